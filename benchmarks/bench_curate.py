@@ -25,9 +25,10 @@ from pathlib import Path
 
 from distributed import Client
 
-from kinlog.curate import curate, dask_client
-from kinlog.samples import wave_motion, write_azure_csv, write_kinect_csv, write_ntu
-from kinlog.session import create_session
+from kinlog.curate.cluster import dask_client
+from kinlog.curate.run import curate
+from kinlog.session.directory import create_session
+from kinlog.simulate.samples import wave_motion, write_azure_csv, write_kinect_csv, write_ntu
 
 WRITERS = {".skeleton": write_ntu, ".csv": write_kinect_csv, "_azure.csv": write_azure_csv}
 SESSION_EVERY = 4  # one item in four is a session

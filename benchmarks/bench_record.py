@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 SIMULATE = """
-from kinlog.motion import builtin_motion
+from kinlog.simulate.motion import builtin_motion
 from kinlog.simulate import simulate_session
 simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
 """
@@ -39,7 +39,7 @@ def sample():  # peak anonymous memory: VmHWM minus the mapped session files' pa
 threading.Thread(target=sample, daemon=True).start()
 from kinlog.evaluate import mocap_truth
 from kinlog.record import RecordOptions, record_session
-from kinlog.session import open_session
+from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
 session = open_session({path!r})
 start = time.perf_counter()

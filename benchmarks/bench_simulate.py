@@ -23,8 +23,9 @@ from converters.arrow_file import write_arrow
 from converters.base import DEFAULT_BATCH_ROWS, ConversionReport
 from converters.schema import StreamMeta, build_batch, make_schema
 from converters.skeletons import KINECT_V2
-from kinlog.motion import BUILTIN_MOTIONS, builtin_motion
-from kinlog.simulate import Rig, simulate_session
+from kinlog.simulate.motion import BUILTIN_MOTIONS, builtin_motion
+from kinlog.simulate.rig import Rig
+from kinlog.simulate.writer import simulate_session
 
 
 def write_rows_seconds(folder: Path, rows: dict[str, int]) -> float:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 import kinlog
-from kinlog.samples import wave_motion, write_kinect_csv
+from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 import kinlog
-from kinlog.export import export_parquet
+from kinlog.io.export import export_parquet
 
 
 def wide_positions(fused: pd.DataFrame, joints: list[str]) -> pd.DataFrame:

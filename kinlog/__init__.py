@@ -4,6 +4,6 @@ The notebook API: ``kinlog.open_session(DIR)`` gives a session whose ``frames()`
 ``fusion.FrameGroup``s on the reference grid and whose ``fuse(method)`` runs fusion over them.
 """
 
-from kinlog.session import Session, create_session, open_session
+from kinlog.session.directory import Session, create_session, open_session
 
 __all__ = ["Session", "create_session", "open_session"]

@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from kinlog.cli import app
 from kinlog.errors import KinlogError
-from kinlog.samples import SampleMotion, wave_motion, write_ntu
-from kinlog.session import create_session, open_session
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import SampleMotion, wave_motion, write_ntu
 
 runner = CliRunner()
 N = 300

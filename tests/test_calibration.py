@@ -11,10 +11,10 @@ from rrd_helpers import read_rrd
 from typer.testing import CliRunner
 
 from converters.skeletons import KINECT_V2
-from kinlog.calibration import calibrate_session, rotation_angle_deg
 from kinlog.cli import app
-from kinlog.samples import SampleMotion, wave_motion, write_kinect_csv
-from kinlog.session import create_session, open_session
+from kinlog.session.calibration import calibrate_session, rotation_angle_deg
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import SampleMotion, wave_motion, write_kinect_csv
 
 runner = CliRunner()
 
@@ -95,9 +95,9 @@ def test_known_transform_recovered(tmp_path: Path, mirrored_share: float) -> Non
 def test_calibration_error_against_truth(tmp_path: Path) -> None:
     """A simulated session reports its manifest's transforms against truth/: zero when the
     manifest holds the truth, the known offset after moving one sensor by 10 cm."""
-    from kinlog.calibration import calibration_error
-    from kinlog.motion import builtin_motion
-    from kinlog.simulate import simulate_session
+    from kinlog.session.calibration import calibration_error
+    from kinlog.simulate.motion import builtin_motion
+    from kinlog.simulate.writer import simulate_session
 
     simulate_session(tmp_path / "sim", builtin_motion("kick", 2.0, 0), seed=0)
     session = open_session(tmp_path / "sim")

@@ -24,18 +24,12 @@ from typer.testing import CliRunner
 
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
-from kinlog.curate import (
-    FILE,
-    METADATA_KEY,
-    SUFFIXES,
-    Item,
-    curate,
-    curate_item,
-    dask_client,
-    parts_dir,
-    result_of,
-)
-from kinlog.samples import (
+from kinlog.curate.cluster import dask_client
+from kinlog.curate.items import FILE, SUFFIXES, Item
+from kinlog.curate.run import curate, curate_item, result_of
+from kinlog.curate.store import METADATA_KEY, parts_dir
+from kinlog.session.directory import create_session
+from kinlog.simulate.samples import (
     SampleMotion,
     wave_motion,
     write_azure_csv,
@@ -44,7 +38,6 @@ from kinlog.samples import (
     write_motive_csv,
     write_ntu,
 )
-from kinlog.session import create_session
 
 runner = CliRunner()
 KNEES_AND_BELOW = ["Knee", "Ankle", "Foot"]

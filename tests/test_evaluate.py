@@ -24,15 +24,9 @@ from converters.skeletons import KINECT_V2, SkeletonModel
 from fusion import METHOD_NAMES, FusionConfig, make_method
 from kinlog.cli import app
 from kinlog.errors import KinlogError
-from kinlog.evaluate import (
-    EvalOptions,
-    SessionEvaluation,
-    SessionEvaluator,
-    blend,
-    bracket,
-    mocap_truth,
-)
-from kinlog.session import create_session, open_session
+from kinlog.evaluate.run import EvalOptions, SessionEvaluation, SessionEvaluator
+from kinlog.evaluate.truth import blend, bracket, mocap_truth
+from kinlog.session.directory import create_session, open_session
 
 runner = CliRunner()
 MS = 1_000_000

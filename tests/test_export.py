@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from converters.arrow_file import ArrowReader
 from kinlog.cli import app
-from kinlog.samples import wave_motion, write_azure_csv, write_kinect_csv
-from kinlog.session import create_session
+from kinlog.session.directory import create_session
+from kinlog.simulate.samples import wave_motion, write_azure_csv, write_kinect_csv
 
 runner = CliRunner()
 

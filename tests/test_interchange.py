@@ -20,8 +20,8 @@ from converters.registry import detect, open_reader
 from converters.schema import positions_array, tracking_array
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
-from kinlog.samples import wave_motion, write_azure_csv, write_kinect_csv
-from kinlog.session import create_session, open_session
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import wave_motion, write_azure_csv, write_kinect_csv
 
 runner = CliRunner()
 N_FRAMES = 45

@@ -19,9 +19,9 @@ from rrd_helpers import read_rrd
 
 from converters.ntu import NtuReader
 from converters.schema import positions_array
-from kinlog.record import RecordOptions, record_session, size_report
-from kinlog.samples import wave_motion, write_kinect_csv
-from kinlog.session import create_session, open_session
+from kinlog.record.recorder import RecordOptions, record_session, size_report
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
 IMPORTER = shutil.which("rerun-importer-kinlog")
 

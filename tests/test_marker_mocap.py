@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
-from kinlog.samples import SampleMotion, wave_motion, write_kinect_csv, write_motive_csv
-from kinlog.session import create_session, open_session
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import SampleMotion, wave_motion, write_kinect_csv, write_motive_csv
 
 runner = CliRunner()
 N = 120

@@ -10,7 +10,7 @@ import pytest
 
 from converters.skeletons import KINECT_V2
 from kinlog.errors import KinlogError
-from kinlog.motion import (
+from kinlog.simulate.motion import (
     BUILTIN_MOTIONS,
     FEET,
     HAND_BEYOND_WRIST,

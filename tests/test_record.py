@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
-from kinlog.record import RecordOptions, record_session
-from kinlog.samples import wave_motion, write_kinect_csv
-from kinlog.session import create_session, open_session
+from kinlog.record.recorder import RecordOptions, record_session
+from kinlog.session.directory import create_session, open_session
+from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
 runner = CliRunner()
 N_FRAMES = 90

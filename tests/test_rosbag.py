@@ -25,7 +25,7 @@ from converters.rosbag import RosbagReader
 from converters.schema import orientations_array, positions_array, tracking_array
 from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
 from kinlog.cli import app
-from kinlog.samples import OPENNI_FRAMES, wave_motion, write_ros_bag
+from kinlog.simulate.samples import OPENNI_FRAMES, wave_motion, write_ros_bag
 
 runner = CliRunner()
 START_NS = 1_700_000_000_000_000_000

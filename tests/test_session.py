@@ -16,9 +16,9 @@ from converters.schema import positions_array, tracking_array
 from converters.skeletons import AZURE_KINECT, KINECT_V2, SkeletonModel
 from kinlog.cli import app
 from kinlog.errors import KinlogError
-from kinlog.samples import wave_motion, write_azure_csv, write_kinect_csv
-from kinlog.session import create_session, fusion_model, open_session
-from kinlog.sync import COLLISION, DUPLICATE
+from kinlog.session.directory import create_session, fusion_model, open_session
+from kinlog.session.sync import COLLISION, DUPLICATE
+from kinlog.simulate.samples import wave_motion, write_azure_csv, write_kinect_csv
 
 runner = CliRunner()
 PERIOD_NS = 1e9 / 30
@@ -250,7 +250,7 @@ def test_fuse_writes_what_the_api_computes(small_session: Path, tmp_path: Path) 
     """The fused Arrow and the diagnostics equal session.fuse() frame by frame, with a config
     file changing the result (a huge r0 against the default)."""
     from fusion import FusionConfig
-    from kinlog.config_io import load_config, save_config
+    from kinlog.config import load_config, save_config
 
     config = FusionConfig(r0=0.5, theta_f=0.1)
     save_config(config, tmp_path / "fusion.toml")

@@ -18,17 +18,17 @@ from converters.schema import positions_array, tracking_array
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
 from kinlog.errors import KinlogError
-from kinlog.motion import BUILTIN_MOTIONS, builtin_motion, torso_forward
-from kinlog.session import load_calibration, open_session
-from kinlog.simulate import (
-    Rig,
+from kinlog.session.directory import load_calibration, open_session
+from kinlog.simulate.motion import BUILTIN_MOTIONS, builtin_motion, torso_forward
+from kinlog.simulate.rig import Rig
+from kinlog.simulate.sensor import (
     SensorModel,
     _ray_capsule_distance2,
     occluded_joints,
     run_starts,
     simulate_sensor,
-    simulate_session,
 )
+from kinlog.simulate.writer import simulate_session
 
 runner = CliRunner()
 IDX = {name: i for i, name in enumerate(KINECT_V2.joints)}

@@ -12,11 +12,11 @@ from typer.testing import CliRunner
 
 from fusion import FusionConfig, FusionError
 from kinlog.cli import app
-from kinlog.config_io import load_config, save_config
+from kinlog.config import load_config, save_config
 from kinlog.errors import KinlogError
-from kinlog.evaluate import SessionEvaluator
-from kinlog.session import open_session
-from kinlog.tune import grid_configs, parse_grid, tune
+from kinlog.evaluate.run import SessionEvaluator
+from kinlog.evaluate.tune import grid_configs, parse_grid, tune
+from kinlog.session.directory import open_session
 
 runner = CliRunner()
 GOOD_R0, ABSURD_R0 = 0.03**2, 100.0  # m^2: Kinect-like noise, and 10 m of it

@@ -12,7 +12,7 @@ from converters.azure_csv import AzureCsvReader
 from converters.errors import ConversionError
 from converters.schema import orientations_array, positions_array, tracking_array
 from converters.skeletons import AZURE_KINECT
-from kinlog.samples import wave_motion, write_azure_csv
+from kinlog.simulate.samples import wave_motion, write_azure_csv
 
 
 def read(path: Path, **kw) -> tuple[pa.Table, AzureCsvReader]:

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from converters.errors import ConversionError
 from converters.registry import open_reader
-from kinlog.samples import (
+from kinlog.simulate.samples import (
     wave_motion,
     write_azure_csv,
     write_azure_json,

@@ -11,7 +11,7 @@ import pytest
 from converters.errors import ConversionError
 from converters.kinect_csv import KinectCsvReader
 from converters.schema import positions_array, tracking_array
-from kinlog.samples import wave_motion, write_kinect_csv
+from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
 
 def read(path: Path, **kw) -> tuple[pa.Table, KinectCsvReader]:

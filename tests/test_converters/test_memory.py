@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from kinlog.samples import write_large_ntu
+from kinlog.simulate.samples import write_large_ntu
 
 CONVERT = """
 from converters.registry import open_reader

@@ -137,7 +137,7 @@ def test_azure_json_truncated_frames(tmp_path: Path) -> None:
 
 
 def test_generated_c3d_round_trip(tmp_path: Path) -> None:
-    from kinlog.samples import write_c3d
+    from kinlog.simulate.samples import write_c3d
 
     rng = np.random.default_rng(3)
     a, b = rng.normal(0, 1, (30, 3)), rng.normal(0, 1, (30, 3))

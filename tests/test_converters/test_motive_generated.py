@@ -12,8 +12,8 @@ from converters.errors import ConversionError
 from converters.motive_csv import MotiveCsvReader
 from converters.schema import orientations_array, positions_array, tracking_array
 from kinlog.errors import KinlogError
-from kinlog.markers import MarkerMapping, apply_weights
-from kinlog.samples import write_motive_csv
+from kinlog.session.markers import MarkerMapping, apply_weights
+from kinlog.simulate.samples import write_motive_csv
 
 
 def read(path: Path) -> tuple[pa.Table, MotiveCsvReader]:

@@ -11,7 +11,7 @@ import pytest
 from converters.errors import ConversionError
 from converters.ntu import NtuReader
 from converters.schema import orientations_array, positions_array, tracking_array
-from kinlog.samples import wave_motion, write_ntu
+from kinlog.simulate.samples import wave_motion, write_ntu
 
 
 def read(path: Path, **kw) -> tuple[pa.Table, NtuReader]:

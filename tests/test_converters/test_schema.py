@@ -17,7 +17,7 @@ from converters.ntu import NtuReader
 from converters.registry import detect, open_reader
 from converters.schema import METADATA_KEY, StreamMeta, positions_array
 from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
-from kinlog.samples import wave_motion, write_ntu
+from kinlog.simulate.samples import wave_motion, write_ntu
 
 
 @pytest.fixture

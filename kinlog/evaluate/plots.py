@@ -16,7 +16,7 @@ from matplotlib.figure import Figure
 
 from converters.arrow_file import atomic_path
 from kinlog.errors import KinlogError
-from kinlog.evaluate import Evaluation, Trajectory
+from kinlog.evaluate.run import Evaluation, Trajectory
 
 DPI = 120
 

@@ -8,7 +8,7 @@ combination (METHOD.md: "tune each method's q on its own before comparing"). Met
 told which fields they read: one that reads none of the grid's keys scores the same for every
 combination, the ranking shows the tie, and ties go to the earliest combination in grid order.
 
-Results are one file per method, ``DIR/best_<method>.toml`` (``kinlog.config_io`` format, a
+Results are one file per method, ``DIR/best_<method>.toml`` (``kinlog.config`` format, a
 ``[fusion]`` table), each usable as it is by ``kinlog fuse --config`` and read back for every
 method at once by ``kinlog evaluate --tuned DIR``.
 """
@@ -25,9 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from fusion import FusionConfig
-from kinlog.config_io import load_config, save_config
+from kinlog.config import load_config, save_config
 from kinlog.errors import KinlogError
-from kinlog.evaluate import SessionEvaluator, format_cell, json_number
+from kinlog.evaluate.metrics import json_number
+from kinlog.evaluate.run import SessionEvaluator
+from kinlog.evaluate.tables import format_cell
 
 GridValue = float | int | bool | str
 Grid = dict[str, tuple[GridValue, ...]]

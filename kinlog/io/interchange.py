@@ -34,9 +34,9 @@ from converters.kinlog_mcap import FUSED_STREAM, KinlogMcapWriter, McapStream
 from converters.trc import TrcWriter
 from fusion import FusionConfig
 from kinlog.errors import KinlogError
-from kinlog.outputs import FusedOutputs
-from kinlog.session import Session
-from kinlog.sync import SyncPlan
+from kinlog.io.outputs import FusedOutputs
+from kinlog.session.directory import Session
+from kinlog.session.sync import SyncPlan
 
 # Rows per MCAP write and grid frames per TRC write: bounded memory, negligible overhead.
 CHUNK = 1024

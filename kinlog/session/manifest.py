@@ -39,7 +39,7 @@ import tomli_w
 from converters.arrow_file import atomic_path
 from converters.schema import kinlog_version
 from kinlog.errors import KinlogError
-from kinlog.markers import MarkerMapping
+from kinlog.session.markers import MarkerMapping
 
 MANIFEST_NAME = "session.toml"
 Role = Literal["kinect", "mocap"]
@@ -61,7 +61,7 @@ class SourceSpec:
     to_global: np.ndarray = field(default_factory=lambda: np.eye(4))
     clock_offset_ns: int = 0
     joint_map: JointMap = field(default_factory=dict)
-    """Mocap only: how fused joints come from its points (see ``kinlog.markers``)."""
+    """Mocap only: how fused joints come from its points (see ``kinlog.session.markers``)."""
     calibration: dict[str, Any] = field(default_factory=dict)
     """How ``to_global`` was estimated, when ``kinlog calibrate`` did it (residuals...)."""
 

@@ -24,8 +24,10 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from kinlog.cli_support import JsonFlag, reports_errors, stdout
-from kinlog.curate import CurateResult, OnItem, curate, dask_client, parts_dir
+from kinlog.cli.support import JsonFlag, reports_errors, stdout
+from kinlog.curate.cluster import dask_client
+from kinlog.curate.run import CurateResult, OnItem, curate
+from kinlog.curate.store import parts_dir
 
 
 @contextmanager

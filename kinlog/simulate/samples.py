@@ -27,7 +27,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
-from kinlog.interchange import write_c3d as write_c3d
+from kinlog.io.interchange import write_c3d as write_c3d
 
 # A standing Kinect v2 skeleton relative to SpineBase, metres, Kinect v2 camera axes
 # (x to the sensor's left, y up, z away from it); the person faces the sensor, so their left

@@ -32,7 +32,7 @@ from converters.skeletons import SkeletonModel
 from kinlog.errors import KinlogError
 
 if TYPE_CHECKING:
-    from kinlog.session import Session
+    from kinlog.session.directory import Session
 
 # The joints that calibrate: the torso (spine, neck, shoulders, hips, clavicles). Limbs and
 # faces move fast and are tracked less consistently between views: fitting them too biases

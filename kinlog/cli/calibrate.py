@@ -8,9 +8,9 @@ from typing import Annotated
 
 import typer
 
-from kinlog.calibration import calibrate_session
-from kinlog.cli_support import JsonFlag, reports_errors, stdout
-from kinlog.session import open_session
+from kinlog.cli.support import JsonFlag, reports_errors, stdout
+from kinlog.session.calibration import calibrate_session
+from kinlog.session.directory import open_session
 
 
 @reports_errors

@@ -1,29 +1,7 @@
-"""Record a session to a Rerun ``.rrd``: what each Kinect saw, what the filter believed and why.
-
-Layout (DESIGN.md "Rerun layout"; the contract of ``kinlog record``):
-
-- timelines ``frame`` (fusion grid index) and ``time`` (session clock: a ``timestamp`` when
-  it is Unix time, otherwise a ``duration`` from the session start);
-- ``world``: static ``ViewCoordinates`` of the global frame and one ``AnnotationContext``
-  whose classes carry joint names and bones, so the viewer draws skeletons;
-- ``world/<sensor>/skeleton`` (Points3D, keypoint ids, one class per source),
-  ``world/<sensor>/camera`` (static pose and Kinect v2 depth frustum),
-  ``world/fused/skeleton`` (the primary method), ``world/methods/<method>/skeleton`` (the
-  others), ``world/mocap/skeleton`` at the mocap's own rate on ``time`` only;
-- diagnostics, one Scalars entity per quantity and sensor with one named series per joint:
-  ``fusion/{d2,likelihood,vote,likelihood_noise,noise,theta,tracking_state}/<sensor>``
-  (``theta``: the vote threshold used), ``fusion/swapped/<sensor>`` (1 when swap correction
-  relabelled that sensor), and per joint ``fusion/fast``, ``fusion/fused_noise``,
-  ``fusion/innovation`` (norm, m);
-- ``error/<method>``: per joint plus ``mean`` (over the evaluation joints), cm, with mocap.
-
-Everything is buffered per chunk of frames and sent with ``send_columns`` (one call per entity
-and chunk, ~100x faster than ``rr.log`` per frame), so memory stays bounded by the chunk.
-"""
+"""Recording a session to Rerun (see ``kinlog.record`` for the layout)."""
 
 from __future__ import annotations
 
-import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -42,23 +20,29 @@ from converters.schema import kinlog_version, positions_array, tracking_array
 from converters.skeletons import SkeletonModel
 from fusion import FrameGroup, FusionConfig, SmoothingMethod, StepResult
 from kinlog.errors import KinlogError
-from kinlog.manifest import SourceSpec
-from kinlog.rerun_layout import (
-    send_skeleton,
-    skeleton_class,
-    time_indexes,
-    view_coordinates,
-)
-from kinlog.session import Session
-from kinlog.sync import SyncPlan
+from kinlog.record.layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
+from kinlog.record.live import LiveOptions, serve_until_interrupted
+from kinlog.session.directory import Session
+from kinlog.session.manifest import SourceSpec
+from kinlog.session.sync import SyncPlan
 
 # Frames per send_columns chunk: ~17 s of capture; a chunk of 5 sensors' diagnostics is a few MB.
 CHUNK_FRAMES = 512
+
+
 MOCAP_CHUNK_ROWS = 4096
+
+
 PER_SENSOR = ("d2", "likelihood", "vote", "likelihood_noise", "noise", "theta")
+
+
 # Kinect v2 depth camera: 512 x 424 pixels, focal length ~365 px (the nominal intrinsics).
 DEPTH_RESOLUTION = (512, 424)
+
+
 DEPTH_FOCAL_PX = 365.0
+
+
 PALETTE = [
     (230, 25, 75),
     (60, 180, 75),
@@ -71,7 +55,10 @@ PALETTE = [
     (210, 245, 60),
     (250, 190, 212),
 ]
+
+
 FUSED_COLOR, MOCAP_COLOR, METHOD_COLOR = (255, 255, 255), (128, 128, 128), (100, 100, 160)
+
 
 # A truth provider: grid times (ns) -> true joint positions (n, J, 3) in the global frame,
 # NaN where mocap cannot be evaluated (gaps, missing markers, outside its span).
@@ -431,49 +418,6 @@ def size_report(path: Path) -> dict[str, int]:
         family = "/".join(chunk.entity_path.strip("/").split("/")[:2]) or "/"
         sizes[family] = sizes.get(family, 0) + chunk.to_record_batch().nbytes
     return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
-
-
-@dataclass
-class LiveOptions:
-    """Where else the recording goes while it is made: a viewer spawned here, a running
-    viewer at a URL, or a gRPC server on loopback that viewers join (even late: it buffers)."""
-
-    spawn: bool = False
-    connect: str | None = None
-    serve: bool = False
-    port: int = 9876
-
-    @property
-    def any(self) -> bool:
-        """Whether any live sink is asked for."""
-        return self.spawn or self.serve or self.connect is not None
-
-    def sinks(self) -> list[object]:
-        """The Rerun sinks for these options (spawning the viewer if asked)."""
-        sinks: list[object] = []
-        if self.spawn:
-            rr.spawn(port=self.port, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.port}/proxy"))
-        if self.connect is not None:
-            sinks.append(rr.GrpcSink(self.connect))
-        if self.serve:
-            sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=self.port))
-        return sinks
-
-
-def serve_until_interrupted(port: int) -> None:
-    """Keep the recording stream, and with it the gRPC server, alive until Ctrl-C."""
-    print(
-        f"serving on rerun+http://127.0.0.1:{port}/proxy (connect with: rerun --connect "
-        f"rerun+http://127.0.0.1:{port}/proxy); Ctrl-C to stop",
-        file=sys.stderr,
-        flush=True,
-    )
-    try:
-        while True:
-            time.sleep(0.5)
-    except KeyboardInterrupt:
-        pass
 
 
 def record_session(

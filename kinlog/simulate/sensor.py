@@ -1,68 +1,28 @@
-"""Simulated multi-Kinect sessions: a true motion seen by N Kinect v2 sensors on an arc.
-
-The rig (:class:`Rig`) stands N Kinects on an arc around the subject, the centre one (the
-reference) in front of the subject's starting direction, each aiming at the subject's
-centre. Each Kinect samples the true joints at 30 Hz and reports them in its own camera
-frame and on its own clock, with the failures of :class:`SensorModel` (every one a switch
-with documented parameters):
-
-- field of view and range: joints outside are not tracked; a body mostly outside is lost;
-- depth-dependent noise along the viewing ray and across it, and a slow per-joint bias;
-- self-occlusion: the ray from the camera to a joint tested against capsules of the other
-  limbs and the torso; an occluded joint is reported inferred with a Kinect-like error;
-- left/right label swaps while the subject faces away from the sensor;
-- whole-body losses (no rows, then a new body id), dropped frames, clock offset and jitter.
-
-:func:`simulate_session` writes a session directory (``session.toml``, one kinlog Arrow
-file per source, the mocap holding the true joints at 120 Hz) and ``truth/``: the sensor
-poses, clock offsets, the simulation's parameters and per-frame failure flags. Everything is
-vectorised over frames and joints and seeded (numpy Generators, one stream per sensor and
-failure, so turning one failure off leaves the others' draws unchanged).
-"""
+"""The simulated Kinect: field of view, depth noise and bias, self-occlusion by body capsules,
+label swaps, body losses, drops and clocks (each failure a switch of SensorModel)."""
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import sys
-import time
 import tomllib
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-import tomli_w
-import typer
 
-from converters.arrow_file import write_arrow
-from converters.base import DEFAULT_BATCH_ROWS, ConversionReport
-from converters.bvh import COORDINATES as WORLD_COORDINATES
 from converters.schema import (
     INFERRED,
     NOT_TRACKED,
     TRACKED,
-    StreamMeta,
-    build_batch,
-    fixed_list_array,
-    kinlog_version,
-    make_schema,
 )
 from converters.skeletons import KINECT_V2
-from kinlog.cli_support import JsonFlag, reports_errors
 from kinlog.errors import KinlogError
-from kinlog.manifest import Manifest, SourceSpec
-from kinlog.motion import BUILTIN_MOTIONS, Motion, load_motion, torso_forward
-from kinlog.session import new_session_directory
+from kinlog.simulate.motion import Motion, torso_forward
 
-FORMAT = "kinlog_simulated"
-MOCAP = "mocap"
-TRUTH = "truth"
 J = KINECT_V2.n_joints
+
+
 _IDX = {name: i for i, name in enumerate(KINECT_V2.joints)}
 
 
@@ -226,11 +186,21 @@ BODY_CAPSULES: tuple[tuple[str, str, float], ...] = (
         ("Hip", "Knee", 0.075), ("Knee", "Ankle", 0.055), ("Ankle", "Foot", 0.045),
     )),
 )  # fmt: skip
+
+
 _TRUNK_CAPSULES = 3
+
+
 # Joints inside the trunk: the camera places them from the trunk's surface it sees.
 _TRUNK_JOINTS = ("SpineBase", "SpineMid", "SpineShoulder", "Neck")
+
+
 _CAPSULE_A = np.array([_IDX[a] for a, _, _ in BODY_CAPSULES])
+
+
 _CAPSULE_B = np.array([_IDX[b] for _, b, _ in BODY_CAPSULES])
+
+
 _CAPSULE_R = np.array([r for _, _, r in BODY_CAPSULES])
 
 
@@ -247,71 +217,24 @@ def _never_hides() -> np.ndarray:
 
 
 _NEVER_HIDES = _never_hides()
+
+
 OCCLUSION_CHUNK = 256  # frames tested at once: (chunk, 25, 16) arrays, cache-sized
+
+
 # Drift target of an inferred joint: its parent (SpineBase, the root, drifts to SpineMid).
 _DRIFT_TO = np.array([dict((c, p) for p, c in KINECT_V2.bones).get(j, _IDX["SpineMid"])
                       for j in range(J)])  # fmt: skip
+
+
 _MIRROR = np.arange(J)
-for _left, _right in KINECT_V2.left_right:
-    _MIRROR[[_left, _right]] = [_right, _left]
+
+
 # One random stream per failure (with the seed and the sensor index), so the draws of one
 # failure do not depend on which others are on.
 _STREAMS = {name: i for i, name in enumerate(
     ("noise", "bias", "occlusion", "swaps", "body_loss", "drops", "clock", "jitter", "body_id",
      "mocap"))}  # fmt: skip
-
-
-@dataclass(frozen=True)
-class Rig:
-    """N Kinects evenly on an arc of ``arc_deg`` around the origin, ``radius_m`` out and
-    ``height_m`` up, aiming at the subject's centre (``aim_height_m`` above the floor).
-    Sensor i stands at angle -arc/2 + i arc/(N-1) from +z (the subject's starting facing),
-    counter-clockwise seen from above; the reference is the centre one, index N // 2."""
-
-    sensors: int = 5
-    arc_deg: float = 180.0
-    radius_m: float = 3.0
-    height_m: float = 1.3
-    aim_height_m: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.sensors < 1 or self.radius_m <= 0 or not 0 <= self.arc_deg <= 360:
-            raise KinlogError("a rig needs at least one sensor, a positive radius and an arc "
-                              "of 0-360 degrees")  # fmt: skip
-
-    @property
-    def names(self) -> list[str]:
-        """Sensor names, ``kinect1`` .. ``kinectN`` along the arc."""
-        return [f"kinect{i + 1}" for i in range(self.sensors)]
-
-    @property
-    def reference(self) -> int:
-        """Index of the reference, the centre sensor."""
-        return self.sensors // 2
-
-    def poses(self) -> np.ndarray:
-        """``(N, 4, 4)`` camera-to-world transforms; camera axes as Kinect v2's: x to the
-        sensor's left, y up, z out of the sensor toward the subject."""
-        angles = np.radians(np.linspace(-self.arc_deg / 2, self.arc_deg / 2, self.sensors)
-                            if self.sensors > 1 else np.zeros(1))  # fmt: skip
-        poses = np.tile(np.eye(4), (self.sensors, 1, 1))
-        for pose, angle in zip(poses, angles, strict=True):
-            position = np.array([self.radius_m * np.sin(angle), self.height_m,
-                                 self.radius_m * np.cos(angle)])  # fmt: skip
-            forward = np.array([0.0, self.aim_height_m, 0.0]) - position
-            forward /= np.linalg.norm(forward)
-            left = np.cross([0.0, 1.0, 0.0], forward)
-            left /= np.linalg.norm(left)
-            pose[:3, :3] = np.column_stack([left, np.cross(forward, left), forward])
-            pose[:3, 3] = position
-        return poses
-
-    def to_reference(self) -> tuple[np.ndarray, np.ndarray]:
-        """The true extrinsics: each camera's frame to the reference camera's ``(N, 4, 4)``
-        (a Kinect's ``to_global``), and the world's ``(4, 4)`` (the mocap's)."""
-        poses = self.poses()
-        world = np.linalg.inv(poses[self.reference])
-        return world @ poses, world
 
 
 @dataclass
@@ -551,153 +474,6 @@ def _body_ids(tracked: np.ndarray, seed: int, index: int) -> np.ndarray:
     return first + np.cumsum(found) - 1
 
 
-def _meta(motion: Motion, digest: str, coordinates: str, rate_hz: float) -> StreamMeta:
-    return StreamMeta(skeleton=KINECT_V2, coordinates=coordinates, source_format=FORMAT,
-                      source_file=motion.name, source_sha256=digest,
-                      converter="kinlog.simulate", rate_hz=rate_hz)  # fmt: skip
-
-
-def _write_kinect(path: Path, run: SensorRun, meta: StreamMeta) -> ConversionReport:
-    """The rows of a sensor's ``present`` slots as a kinlog Arrow file."""
-    schema = make_schema(meta)
-    rows = np.flatnonzero(run.present)
-    report = ConversionReport(records=len(run.present), rows=len(rows))
-    report.dropped.update({
-        "dropped frame": int(run.dropped.sum()),
-        "body lost": int((run.body_lost & ~run.dropped).sum()),
-        "body out of view": int((~run.detected & ~run.body_lost & ~run.dropped).sum()),
-    })  # fmt: skip
-
-    def batches() -> Iterator[pa.RecordBatch]:
-        for start in range(0, len(rows), DEFAULT_BATCH_ROWS):
-            take = rows[start : start + DEFAULT_BATCH_ROWS]
-            yield build_batch(schema, run.name, frame=take, device_timestamp_ns=run.device_ns[take],
-                              body_id=run.body_id[take], positions=run.positions[take],
-                              tracking_state=run.tracking[take])  # fmt: skip
-
-    return write_arrow(path, schema, batches(), report)
-
-
-def _write_mocap(path: Path, motion: Motion, model: SensorModel, seed: int,
-                 digest: str) -> int:  # fmt: skip
-    """The true joints at ``mocap_rate_hz`` with millimetre noise, world frame; rows."""
-    schema = make_schema(_meta(motion, digest, WORLD_COORDINATES, model.mocap_rate_hz))
-    n = int(np.floor(motion.duration_s * model.mocap_rate_hz)) + 1
-    rng = _rng(seed, 0, "mocap")
-
-    def batches() -> Iterator[pa.RecordBatch]:
-        for start in range(0, n, DEFAULT_BATCH_ROWS):
-            frames = np.arange(start, min(start + DEFAULT_BATCH_ROWS, n))
-            t_s = frames / model.mocap_rate_hz
-            shape = (len(frames), J)
-            truth = motion.sample(t_s) + rng.normal(0.0, model.mocap_noise_m, (*shape, 3))
-            yield build_batch(schema, MOCAP, frame=frames,
-                              device_timestamp_ns=np.round(t_s * 1e9).astype(np.int64),
-                              body_id=np.ones(len(frames), dtype=np.int64), positions=truth,
-                              tracking_state=np.full(shape, TRACKED, np.uint8))  # fmt: skip
-
-    write_arrow(path, schema, batches(), ConversionReport(records=n, rows=n))
-    return n
-
-
-def _flags_table(runs: list[SensorRun]) -> pa.Table:
-    """Per sensor and capture slot: what the sensor model did (the truth behind the rows)."""
-    bools = pa.list_(pa.field("joint", pa.bool_(), nullable=False), J)
-    columns = {
-        "sensor": pa.array(np.repeat([r.name for r in runs], [len(r.true_ns) for r in runs])),
-        "frame": pa.array(np.concatenate([np.arange(len(r.true_ns)) for r in runs])),
-        "true_time_ns": pa.array(np.concatenate([r.true_ns for r in runs])),
-        "device_timestamp_ns": pa.array(np.concatenate([r.device_ns for r in runs])),
-        "body_id": pa.array(np.concatenate([r.body_id for r in runs])),
-        **{name: pa.array(np.concatenate([getattr(r, name) for r in runs])) for name in
-           ("present", "dropped", "detected", "body_lost", "facing_away", "swapped")},
-        **{name: fixed_list_array(np.concatenate([getattr(r, name) for r in runs]), bools)
-           for name in ("in_view", "occluded")},
-    }  # fmt: skip
-    doc = {"joints": list(KINECT_V2.joints), "note": "in_view and occluded are per true joint, "
-           "before any left/right swap; a row was written where present"}  # fmt: skip
-    return pa.table(columns).replace_schema_metadata({b"kinlog": json.dumps(doc).encode()})
-
-
-def _matrix(m: np.ndarray) -> list[list[float]]:
-    return [[float(v) for v in row] for row in m]
-
-
-def _write_truth(folder: Path, runs: list[SensorRun], rig: Rig, document: dict[str, Any]) -> None:
-    """``truth/``: extrinsics (usable as ``session create --calibration``), clock offsets,
-    the simulation's parameters and the per-frame flags."""
-    cameras, world = rig.to_reference()
-    extrinsics = {r.name: {"matrix": _matrix(camera), "camera_to_world": _matrix(pose)}
-                  for r, camera, pose in zip(runs, cameras, rig.poses(), strict=True)}  # fmt: skip
-    extrinsics[MOCAP] = {"matrix": _matrix(world)}
-    offsets = {r.name: {"device_minus_true_ns": r.offset_ns, "clock_offset_ns": -r.offset_ns}
-               for r in runs}  # fmt: skip
-    for name, doc in (("extrinsics", extrinsics), ("clock_offsets", offsets),
-                      ("simulation", document)):  # fmt: skip
-        (folder / f"{name}.toml").write_text(tomli_w.dumps(doc))
-    pq.write_table(_flags_table(runs), folder / "flags.parquet")
-
-
-def simulate_session(directory: str | Path, motion: Motion, rig: Rig | None = None,
-                     model: SensorModel | None = None, seed: int = 0,
-                     calibrated: bool = True) -> dict[str, Any]:  # fmt: skip
-    """Simulate ``rig`` watching ``motion`` and write the session directory; all or nothing.
-
-    Calibrated: the manifest holds the true ``to_global`` (camera -> reference camera; the
-    mocap's world -> reference camera) and clock offsets (minus each device's offset), so
-    sync and fusion need no estimation. Uncalibrated: identity and zero, the truth only in
-    ``truth/``. Returns the summary ``kinlog simulate --json`` prints.
-    """
-    rig, model = rig or Rig(), model or SensorModel()
-    document = {"motion": motion.name, "motion_notes": list(motion.notes), "seed": seed,
-                "calibrated": calibrated, "rig": dataclasses.asdict(rig),
-                "sensor_model": dataclasses.asdict(model), "joint_sources": motion.mapping,
-                "kinlog_version": kinlog_version()}  # fmt: skip
-    digest = hashlib.sha256(json.dumps(document, sort_keys=True).encode()).hexdigest()
-    runs = [simulate_sensor(motion, pose, i, model, seed, i == rig.reference)
-            for i, pose in enumerate(rig.poses())]  # fmt: skip
-    cameras, world = rig.to_reference()
-    target = Path(directory)
-    with new_session_directory(target) as staging:
-        (staging / TRUTH).mkdir()
-        specs = []
-        for run, camera in zip(runs, cameras, strict=True):
-            _write_kinect(staging / f"{run.name}.arrow", run,
-                          _meta(motion, digest, "kinect_v2_camera", model.rate_hz))  # fmt: skip
-            specs.append(SourceSpec(run.name, "kinect", f"{run.name}.arrow", KINECT_V2.name,
-                                    camera if calibrated else np.eye(4),
-                                    -run.offset_ns if calibrated else 0))  # fmt: skip
-        mocap_rows = _write_mocap(staging / f"{MOCAP}.arrow", motion, model, seed, digest)
-        specs.append(SourceSpec(MOCAP, "mocap", f"{MOCAP}.arrow", KINECT_V2.name,
-                                world if calibrated else np.eye(4)))  # fmt: skip
-        Manifest(target.name, runs[rig.reference].name, tuple(specs)).save(staging)
-        _write_truth(staging / TRUTH, runs, rig, document)
-    return _summary(target, motion, runs, mocap_rows, model) | {
-        "reference": runs[rig.reference].name, "calibrated": calibrated}  # fmt: skip
-
-
-def _summary(target: Path, motion: Motion, runs: list[SensorRun], mocap_rows: int,
-             model: SensorModel) -> dict[str, Any]:  # fmt: skip
-    """Per source its frames and rows; per Kinect the shares of what went wrong."""
-    sources: dict[str, Any] = {}
-    for run in runs:
-        rows, slots = run.present, len(run.present)
-        joints = run.tracking[rows]
-        sources[run.name] = {
-            "frames": slots, "rows": int(rows.sum()), "body_ids": len(np.unique(run.body_id[rows])),
-            "inferred_joints": round(float(np.mean(joints == INFERRED)) if rows.any() else 0, 4),
-            "not_tracked_joints": round(float(np.mean(joints == NOT_TRACKED))
-                                        if rows.any() else 0, 4),
-            "swapped_frames": round(float(run.swapped[rows].mean()) if rows.any() else 0, 4),
-            "lost_frames": round(float(np.mean(~run.detected | run.body_lost)), 4),
-            "dropped_frames": round(float(run.dropped.mean()), 4),
-            "clock_offset_ms": run.offset_ns / 1e6,
-        }  # fmt: skip
-    sources[MOCAP] = {"frames": mocap_rows, "rows": mocap_rows, "rate_hz": model.mocap_rate_hz}
-    return {"session": str(target), "motion": motion.name, "duration_s": motion.duration_s,
-            "sources": sources}  # fmt: skip
-
-
 def load_model(path: Path) -> SensorModel:
     """A sensor model TOML: ``SensorModel`` fields at top level or under ``[sensor_model]``."""
     try:
@@ -708,53 +484,3 @@ def load_model(path: Path) -> SensorModel:
         return SensorModel.from_dict(doc.get("sensor_model", doc))
     except (KinlogError, TypeError) as err:
         raise KinlogError(f"{path}: {err}") from err
-
-
-_MOTION_HELP = "A built-in motion (" + "; ".join(
-    f"{name}: {(fn.__doc__ or '').split(',')[0].lower()}" for name, fn in BUILTIN_MOTIONS.items()
-) + ") or a BVH file."  # fmt: skip
-
-
-@reports_errors
-def simulate_command(
-    motion: Annotated[str, typer.Argument(help=_MOTION_HELP, show_default=False)],
-    output: Annotated[Path, typer.Option("-o", "--output", help="New session directory.")],
-    sensors: Annotated[int, typer.Option(help="Kinects on the arc.", min=1)] = 5,
-    arc: Annotated[float, typer.Option(help="Arc the Kinects span, degrees.")] = 180.0,
-    radius: Annotated[float, typer.Option(help="Kinects' distance from the centre, m.")] = 3.0,
-    height: Annotated[float, typer.Option(help="Height of the Kinects, m.")] = 1.3,
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
-    no_calibration: Annotated[bool, typer.Option(
-        "--no-calibration", help="Identity transforms and zero offsets in the manifest (the "
-        "truth only in truth/), to exercise calibration and offset estimation.")] = False,
-    duration: Annotated[float | None, typer.Option(
-        help="Seconds of a built-in motion (default 20); trims a BVH file.")] = None,
-    units: Annotated[str | None, typer.Option(
-        help="BVH units: m, cm, mm, inch, cmu or metres per unit (default: from stature).")] = None,
-    mapping: Annotated[Path | None, typer.Option(
-        help="BVH joint mapping TOML: KinectJoint = \"BvhJoint\" (or a list, averaged).")] = None,
-    model: Annotated[Path | None, typer.Option(
-        "--model", help="Sensor model TOML (SensorModel fields) instead of the defaults.")] = None,
-    off: Annotated[list[str] | None, typer.Option(
-        "--off", help="Switch a failure model off (repeat): " + ", ".join(SensorModel.switches())
-        + ".")] = None,
-    json_out: JsonFlag = False,
-) -> None:  # fmt: skip
-    """Simulate Kinects on an arc watching a motion, and write a session with mocap truth."""
-    started = time.perf_counter()
-    sensor_model = (load_model(model) if model else SensorModel()).without(*(off or []))
-    rig = Rig(sensors, arc, radius, height)
-    true_motion = load_motion(motion, duration, seed, units, mapping)
-    summary = simulate_session(output, true_motion, rig, sensor_model, seed, not no_calibration)
-    summary["seconds"] = round(time.perf_counter() - started, 3)
-    if json_out:
-        print(json.dumps(summary, indent=2))
-        return
-    kinects = [s for n, s in summary["sources"].items() if n != MOCAP]
-    shares = {k: sum(s[k] for s in kinects) / len(kinects)
-              for k in ("inferred_joints", "swapped_frames", "lost_frames")}  # fmt: skip
-    print(f"simulated {true_motion.name} ({true_motion.duration_s:.1f} s) seen by {len(kinects)} "
-          f"Kinects into {output} in {summary['seconds']:.1f} s: inferred joints "
-          f"{100 * shares['inferred_joints']:.1f} %, swapped frames "
-          f"{100 * shares['swapped_frames']:.1f} %, lost frames "
-          f"{100 * shares['lost_frames']:.1f} %", file=sys.stderr)  # fmt: skip

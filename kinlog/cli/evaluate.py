@@ -1,7 +1,8 @@
 """``kinlog evaluate`` and ``kinlog tune``: fusion methods scored against the sessions' mocap.
 
-The logic is in ``kinlog.evaluate`` (resampling, alignment, metrics, tables), ``kinlog.tune``
-(grid search) and ``kinlog.plots`` (figures); these commands parse options and print.
+The logic is in ``kinlog.evaluate`` (resampling, alignment, metrics, tables),
+``kinlog.evaluate.tune``
+(grid search) and ``kinlog.evaluate.plots`` (figures); these commands parse options and print.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from typing import Annotated
 import typer
 
 from fusion import METHOD_NAMES, FusionConfig
-from kinlog.cli_support import JsonFlag, reports_errors
-from kinlog.config_io import load_config
+from kinlog.cli.support import JsonFlag, reports_errors
+from kinlog.config import load_config
 from kinlog.errors import KinlogError
-from kinlog.evaluate import SCORING, EvalOptions, evaluate, method_names, session_evaluators
-from kinlog.plots import write_figures
-from kinlog.session import open_session
-from kinlog.tune import parse_grid, tune, tuned_configs, write_best
+from kinlog.evaluate.plots import write_figures
+from kinlog.evaluate.run import SCORING, EvalOptions, evaluate, method_names, session_evaluators
+from kinlog.evaluate.tune import parse_grid, tune, tuned_configs, write_best
+from kinlog.session.directory import open_session
 
 DEFAULT_JOINT = "KneeRight"  # the paper's Fig. 2 joint
 

@@ -11,12 +11,13 @@ from typing import Annotated
 import typer
 
 from fusion import METHOD_NAMES, FusionConfig
-from kinlog.cli_support import JsonFlag, reports_errors
-from kinlog.config_io import load_config
+from kinlog.cli.support import JsonFlag, reports_errors
+from kinlog.config import load_config
 from kinlog.errors import KinlogError
-from kinlog.evaluate import mocap_truth
-from kinlog.record import LiveOptions, RecordOptions, record_session
-from kinlog.session import open_session
+from kinlog.evaluate.truth import mocap_truth
+from kinlog.record.live import LiveOptions
+from kinlog.record.recorder import RecordOptions, record_session
+from kinlog.session.directory import open_session
 
 
 @reports_errors

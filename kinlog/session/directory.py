@@ -40,11 +40,17 @@ from fusion import (
     make_method,
 )
 from fusion.smoother import SmoothedTrack
-from kinlog.association import Association, SensorRows, associate, associate_each, torso_centres
-from kinlog.clock import OffsetEstimate, estimate_offset, speed_signal
 from kinlog.errors import KinlogError
-from kinlog.manifest import Manifest, SourceSpec, load_manifest, rigid_transform
-from kinlog.sync import SourceFrames, SyncPlan, plan_sync, source_frames
+from kinlog.session.association import (
+    Association,
+    SensorRows,
+    associate,
+    associate_each,
+    torso_centres,
+)
+from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
+from kinlog.session.manifest import Manifest, SourceSpec, load_manifest, rigid_transform
+from kinlog.session.sync import SourceFrames, SyncPlan, plan_sync, source_frames
 
 # Grid frames gathered per chunk: large enough to amortise the per-chunk take, small enough
 # that a chunk of five sensors' positions stays near 1 MB.
@@ -161,7 +167,7 @@ class Session:
         return len(kinects) == 1 or any(not np.allclose(s.to_global, np.eye(4)) for s in kinects)
 
     def association(self) -> Association:
-        """Fused body ids of every row (see ``kinlog.association``), computed once."""
+        """Fused body ids of every row (see ``kinlog.session.association``), computed once."""
         if self._association is None:
             reference = self.source(self.manifest.reference)
             ref_ts = reference[1].column("timestamp_ns").to_numpy()
@@ -222,7 +228,7 @@ class Session:
 
     def estimate_offsets(self, body: int | None = None) -> dict[str, OffsetEstimate]:
         """Each non-reference Kinect's clock offset to the reference, from the motion (see
-        ``kinlog.clock``); the reference keeps its manifest offset. Does not save."""
+        ``kinlog.session.clock``); the reference keeps its manifest offset. Does not save."""
         signals = {}
         for spec in self.manifest.kinects:
             _, table = self.source(spec.name)

@@ -18,7 +18,7 @@ import numpy as np
 import pyarrow as pa
 
 from converters.schema import TRACKED, positions_array, take_rows, tracking_array
-from kinlog.sync import SourceFrames
+from kinlog.session.sync import SourceFrames
 
 # Resampling step of the speed signals, and the least overlap (share of the shorter
 # recording) a lag must leave for its correlation to count.

@@ -18,14 +18,15 @@ from typing import Annotated
 
 import typer
 
-from kinlog.cli_support import JsonFlag, reports_errors
+from kinlog.cli.support import JsonFlag, reports_errors
 from kinlog.errors import KinlogError
-from kinlog.evaluate import Evaluation, evaluate, mocap_truth
-from kinlog.manifest import MANIFEST_NAME
-from kinlog.motion import BUILTIN_MOTIONS, builtin_motion
-from kinlog.record import RecordOptions, RecordSummary, record_session
-from kinlog.session import Session, open_session
-from kinlog.simulate import simulate_session
+from kinlog.evaluate.run import Evaluation, evaluate
+from kinlog.evaluate.truth import mocap_truth
+from kinlog.record.recorder import RecordOptions, RecordSummary, record_session
+from kinlog.session.directory import Session, open_session
+from kinlog.session.manifest import MANIFEST_NAME
+from kinlog.simulate.motion import BUILTIN_MOTIONS, builtin_motion
+from kinlog.simulate.writer import simulate_session
 
 RECORDED_METHODS = ("default", "average", "centre")
 

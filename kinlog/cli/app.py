@@ -22,19 +22,20 @@ from converters.base import ConversionReport, SkeletonReader
 from converters.registry import FORMATS, open_reader
 from converters.rosbag import bag_topics, is_bag
 from fusion import METHOD_NAMES, FusionConfig
-from kinlog.calibrate_cli import calibrate_command
-from kinlog.cli_support import JsonFlag, reports_errors, stdout
-from kinlog.config_io import load_config
-from kinlog.curate_cli import curate_command
-from kinlog.demo import demo_command
+from kinlog.cli.calibrate import calibrate_command
+from kinlog.cli.curate import curate_command
+from kinlog.cli.demo import demo_command
+from kinlog.cli.evaluate import evaluate_command, tune_command
+from kinlog.cli.export import export_command
+from kinlog.cli.progress import progress_bar
+from kinlog.cli.record import record_command, view_command
+from kinlog.cli.simulate import simulate_command
+from kinlog.cli.support import JsonFlag, reports_errors, stdout
+from kinlog.config import load_config
 from kinlog.errors import KinlogError
-from kinlog.evaluate_cli import evaluate_command, tune_command
-from kinlog.export import export_command, fused_outputs
-from kinlog.progress import progress_bar
-from kinlog.record_cli import record_command, view_command
-from kinlog.session import create_session, open_session, session_summary
-from kinlog.simulate import simulate_command
-from kinlog.summary import StreamSummary, inspect_json
+from kinlog.io.interchange import fused_outputs
+from kinlog.io.summary import StreamSummary, inspect_json
+from kinlog.session.directory import create_session, open_session, session_summary
 
 app = typer.Typer(
     name="kinlog",

@@ -24,7 +24,7 @@ import rerun as rr
 from converters.errors import ConversionError
 from converters.registry import detect, open_reader
 from converters.schema import positions_array, tracking_array
-from kinlog.rerun_layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
+from kinlog.record.layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
 
 # Formats left to Rerun's own importers (it reads .mcap natively; .rrd is its own format).
 LEFT_TO_RERUN = (".mcap", ".rrd", ".rbl")
