@@ -3,7 +3,6 @@ the metrics and the frame contract)."""
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -11,7 +10,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from fusion import METHOD_NAMES, FusionConfig, SmoothingMethod, StepResult
+from fusion import METHOD_NAMES, FusionConfig, StepResult
 from kinlog.errors import KinlogError
 from kinlog.evaluate.metrics import MethodMetrics, MethodTrace, json_number, mean_metrics
 from kinlog.evaluate.tables import _pct, format_cell, method_table, motion_table
@@ -131,36 +130,20 @@ def observed_joints(result: StepResult) -> np.ndarray:
     return ~np.isnan(result.noise).all(axis=0) | np.isfinite(result.fused_measurement).all(-1)
 
 
-def method_estimates(
-    session: Session, plan: SyncPlan, method: str, config: FusionConfig
-) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """``(t_ns, position (J, 3), observed (J,))`` of ``method`` per grid frame. Streaming
-    methods run through `Session.fuse`; a smoothing method (``smoothed``) runs forward once,
-    keeping only which joints it observed, and its smoothed track replaces the forward
-    estimates (one pass, where `Session.fuse` needs two to hand out whole results)."""
-    step = session.method(method, config)
-    if not isinstance(step, SmoothingMethod):
-        for _, result in session.fuse(method, config, plan):
-            yield result.t_ns, result.position, observed_joints(result)
-        return
-    observed = [observed_joints(step.step(group)) for group in session.frames(plan)]
-    if observed:  # a session without frames has nothing to smooth
-        track = step.finish()
-        yield from zip(track.t_ns.tolist(), track.position, observed, strict=True)
-
-
 def fused_chunks(
-    session: Session, plan: SyncPlan, method: str, config: FusionConfig, chunk: int
-) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
-    """``(start, times_ns (n,), positions (n, J, 3), observed (n, J))`` of ``method``'s
-    estimates, n <= chunk grid frames at a time."""
-    frames = method_estimates(session, plan, method, config)
-    for start in itertools.count(0, chunk):
-        batch = list(itertools.islice(frames, chunk))
-        if not batch:
-            return
-        times, positions, observed = zip(*batch, strict=True)
-        yield start, np.array(times, dtype=np.int64), np.stack(positions), np.stack(observed)
+    session: Session, plan: SyncPlan, configs: Mapping[str, FusionConfig], chunk: int
+) -> Iterator[tuple[int, np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]]:
+    """``(start, times_ns (n,), {method: (positions (n, J, 3), observed (n, J))})`` of every
+    method in ``configs``, fused in lockstep by `Session.run`, n <= chunk grid frames at a
+    time (a smoothing method's estimates are its smoothed ones)."""
+    for block in session.run(configs, plan=plan, chunk=chunk):
+        yield block.start, block.t_ns, {
+            m: (
+                block.stacked(m, "position"),
+                np.stack([observed_joints(r) for r in results]),
+            )
+            for m, results in block.results.items()
+        }
 
 
 class SessionEvaluator:
@@ -216,9 +199,10 @@ class SessionEvaluator:
         fitted once, never per frame."""
         method_names([method])
         fit = RigidFit()
-        for _, times, estimate, observed in fused_chunks(
-            self.session, self.plan, method, config, self.options.chunk
+        for _, times, fused in fused_chunks(
+            self.session, self.plan, {method: config}, self.options.chunk
         ):
+            estimate, observed = fused[method]
             seen = np.where(observed[..., None], estimate, np.nan)
             fit.add(truth(times)[:, self.joints], seen[:, self.joints])
         return fit.solve(method)
@@ -228,17 +212,15 @@ class SessionEvaluator:
         frames = self.plan.grid.frames
         traces = {m: MethodTrace(self.joints, self.bones, self.traced, frames) for m in configs}
         truth_trace = MethodTrace(self.joints, self.bones, self.traced, frames)
-        streams = [
-            fused_chunks(self.session, self.plan, m, c, self.options.chunk)
-            for m, c in configs.items()
-        ]
-        for chunks in zip(*streams, strict=True):
-            start, times, _, _ = chunks[0]
+        for start, times, fused in fused_chunks(
+            self.session, self.plan, configs, self.options.chunk
+        ):
             truth = self.truth(times)
             everywhere = np.ones(truth.shape[:2], dtype=bool)
             truth_trace.add(start, times, truth, everywhere, everywhere, truth)
-            common = np.logical_and.reduce([observed for *_, observed in chunks])
-            for trace, (_, _, estimate, observed) in zip(traces.values(), chunks, strict=True):
+            common = np.logical_and.reduce([observed for _, observed in fused.values()])
+            for m, trace in traces.items():
+                estimate, observed = fused[m]
                 scored = {"observed": observed, "common": common, "all": everywhere}
                 trace.add(start, times, estimate, observed, scored[self.options.scoring], truth)
         return SessionEvaluation(

@@ -18,7 +18,7 @@ import tomli_w
 from converters.arrow_file import atomic_path
 from converters.schema import kinlog_version, positions_array, tracking_array
 from converters.skeletons import SkeletonModel
-from fusion import FrameGroup, FusionConfig, SmoothingMethod, StepResult
+from fusion import FrameGroup, FusionConfig, StepResult
 from kinlog.errors import KinlogError
 from kinlog.record.layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
 from kinlog.record.live import LiveOptions, serve_until_interrupted
@@ -212,28 +212,20 @@ class Recorder:
     # -- streaming ----------------------------------------------------------------------
     def run(self) -> int:
         """Fuse with every method, logging a chunk at a time; returns frames logged."""
-        config = self.options.config
-        steps = {m: self.session.method(m, config) for m in self.options.methods}
-        tracks = {
-            m: self.session.smoothed_track(m, config, self.plan)
-            for m, step in steps.items()
-            if isinstance(step, SmoothingMethod)
-        }
-        chunk, logged = _Chunk(results={m: [] for m in steps}), 0
-        for frame, group in enumerate(self.session.frames(self.plan)):
-            results = {m: step.step(group) for m, step in steps.items()}
-            for m, track in tracks.items():
-                results[m] = track.replace_estimate(frame, results[m])
-            if frame % self.options.decimate:
-                continue
-            chunk.frames.append(frame)
-            chunk.times.append(group.t_ns)
-            chunk.groups.append(group)
-            for m, result in results.items():
-                chunk.results[m].append(result)
-            if len(chunk.frames) >= CHUNK_FRAMES:
-                logged += self._flush(chunk)
-                chunk = _Chunk(results={m: [] for m in steps})
+        methods = self.options.methods
+        chunk, logged = _Chunk(results={m: [] for m in methods}), 0
+        for block in self.session.run(methods, self.options.config, self.plan):
+            for k, frame in enumerate(block.frames):
+                if frame % self.options.decimate:
+                    continue
+                chunk.frames.append(frame)
+                chunk.times.append(block.groups[k].t_ns)
+                chunk.groups.append(block.groups[k])
+                for m, results in block.results.items():
+                    chunk.results[m].append(results[k])
+                if len(chunk.frames) >= CHUNK_FRAMES:
+                    logged += self._flush(chunk)
+                    chunk = _Chunk(results={m: [] for m in methods})
         logged += self._flush(chunk)
         self._log_mocap()
         return logged

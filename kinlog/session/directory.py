@@ -17,7 +17,7 @@ import os
 import shutil
 import tempfile
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -31,6 +31,7 @@ from converters.registry import open_reader
 from converters.schema import COORDINATES, StreamMeta, positions_array, take_rows, tracking_array
 from converters.skeletons import AZURE_KINECT, KINECT_V2, SkeletonModel, joint_map
 from fusion import (
+    METHOD_NAMES,
     FrameGroup,
     FusionConfig,
     FusionMethod,
@@ -303,17 +304,43 @@ class Session:
             geometry,
         )
 
-    def smoothed_track(
-        self, method: str, config: FusionConfig | None = None, plan: SyncPlan | None = None
-    ) -> SmoothedTrack | None:
-        """For a smoothing method (``smoothed``), its smoothed track over the whole session
-        (one forward pass); None for a streaming method."""
-        step = self.method(method, config)
-        if not isinstance(step, SmoothingMethod):
-            return None
-        for group in self.frames(plan):
-            step.step(group)
-        return step.finish()
+    def run(
+        self,
+        methods: Sequence[str] | Mapping[str, FusionConfig] | str = "default",
+        config: FusionConfig | None = None,
+        plan: SyncPlan | None = None,
+        chunk: int = CHUNK_FRAMES,
+    ) -> Iterator[SessionBlock]:
+        """The one session pipeline: every method in ``methods`` fused over the grid in
+        lockstep, yielded a block of at most ``chunk`` grid frames at a time.
+
+        ``methods`` is one method name, several (all with ``config``, default
+        `FusionConfig()`), or a mapping of name to its own config. Each block holds the
+        frames' observations and, per method, one `StepResult` per frame, so fuse, record,
+        evaluate and export all see the same results. A smoothing method (``smoothed``) is
+        handled here and nowhere else: it is run forward once over the whole session first,
+        and its smoothed estimate replaces the forward one in every result it yields (its
+        track costs O(frames x joints); every other method's memory is one block)."""
+        configs = _method_configs(methods, config)
+        plan = plan or self.plan()
+        steps = {m: self.method(m, c) for m, c in configs.items()}
+        tracks: dict[str, SmoothedTrack] = {}
+        for name, step in steps.items():
+            if isinstance(step, SmoothingMethod):
+                for group in self.frames(plan, chunk):
+                    step.step(group)
+                if plan.grid.frames:
+                    tracks[name] = step.finish()
+                steps[name] = self.method(name, configs[name])
+        groups: list[FrameGroup] = []
+        start = 0
+        for frame, group in enumerate(self.frames(plan, chunk)):
+            groups.append(group)
+            if len(groups) == chunk:
+                yield _fused_block(start, groups, steps, tracks)
+                start, groups = frame + 1, []
+        if groups:
+            yield _fused_block(start, groups, steps, tracks)
 
     def fuse(
         self,
@@ -321,16 +348,74 @@ class Session:
         config: FusionConfig | None = None,
         plan: SyncPlan | None = None,
     ) -> Iterator[tuple[FrameGroup, StepResult]]:
-        """Run fusion ``method`` (a METHOD.md name) over the session, streaming.
+        """Fusion ``method`` over the session, one ``(group, result)`` per grid frame: the
+        per-frame view of `run` for a single method."""
+        for block in self.run(method, config, plan):
+            yield from zip(block.groups, block.results[method], strict=True)
 
-        A smoothing method needs the whole session first: its track is computed in a first
-        forward pass, and a second pass yields each frame's forward result with the smoothed
-        estimate in place (memory: the track, O(frames x joints), nothing per sensor)."""
-        track = self.smoothed_track(method, config, plan)
-        step = self.method(method, config)
-        for k, group in enumerate(self.frames(plan)):
-            result = step.step(group)
-            yield group, result if track is None else track.replace_estimate(k, result)
+
+@dataclass(frozen=True)
+class SessionBlock:
+    """Consecutive grid frames ``start .. start + len(groups)`` of a session, each method's
+    results beside the observations they were fused from."""
+
+    start: int
+    """Grid index of the block's first frame."""
+    groups: list[FrameGroup]
+    """The frames' observations, in the global frame."""
+    results: Mapping[str, Sequence[StepResult]]
+    """Per method name, one result per frame of the block."""
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        """(n,) grid times of the block's frames, ns."""
+        return np.array([g.t_ns for g in self.groups], dtype=np.int64)
+
+    @property
+    def frames(self) -> range:
+        """Grid indices of the block's frames."""
+        return range(self.start, self.start + len(self.groups))
+
+    def stacked(self, method: str, field: str) -> np.ndarray:
+        """One result field of ``method`` over the block, with a leading frame axis."""
+        return np.stack([getattr(r, field) for r in self.results[method]])
+
+
+def _method_configs(
+    methods: Sequence[str] | Mapping[str, FusionConfig] | str, config: FusionConfig | None
+) -> dict[str, FusionConfig]:
+    """Method name -> config for `Session.run`, unknown names refused before any work."""
+    if isinstance(methods, str):
+        methods = [methods]
+    configs = (
+        dict(methods)
+        if isinstance(methods, Mapping)
+        else {m: config or FusionConfig() for m in methods}
+    )
+    unknown = [m for m in configs if m not in METHOD_NAMES]
+    if unknown:
+        raise KinlogError(f"unknown method {unknown[0]!r}; known: {', '.join(METHOD_NAMES)}")
+    if not configs:
+        raise KinlogError("no fusion method given")
+    return configs
+
+
+def _fused_block(
+    start: int,
+    groups: list[FrameGroup],
+    steps: Mapping[str, FusionMethod],
+    tracks: Mapping[str, SmoothedTrack],
+) -> SessionBlock:
+    results: dict[str, list[StepResult]] = {}
+    for name, step in steps.items():
+        out = [step.step(group) for group in groups]
+        if name in tracks:
+            out = [tracks[name].replace_estimate(start + k, r) for k, r in enumerate(out)]
+        results[name] = out
+    return SessionBlock(start, groups, results)
 
 
 def session_summary(session: Session) -> dict[str, object]:
