@@ -256,7 +256,7 @@ def test_fuse_writes_what_the_api_computes(small_session: Path, tmp_path: Path) 
     save_config(config, tmp_path / "fusion.toml")
     assert load_config(tmp_path / "fusion.toml") == config
     out = tmp_path / "fused.arrow"
-    result = runner.invoke(app, ["fuse", str(small_session), "-o", str(out), "--preset",
+    result = runner.invoke(app, ["fuse", str(small_session), "-o", str(out), "--method",
                                  "paper", "--config", str(tmp_path / "fusion.toml")])  # fmt: skip
     assert result.exit_code == 0, result.output
     expected = [r for _, r in open_session(small_session).fuse("paper", config)]
@@ -304,7 +304,7 @@ def test_inspect_session_json(small_session: Path) -> None:
 
 def test_fuse_smooth_writes_the_smoothed_track(small_session: Path, tmp_path: Path) -> None:
     out = tmp_path / "smooth.arrow"
-    result = runner.invoke(app, ["fuse", str(small_session), "-o", str(out), "--smooth"])
+    result = runner.invoke(app, ["fuse", str(small_session), "-o", str(out), "--method", "smoothed"])
     assert result.exit_code == 0, result.output
     smoothed = [r.position for _, r in open_session(small_session).fuse("smoothed")]
     forward = [r.position for _, r in open_session(small_session).fuse("default")]

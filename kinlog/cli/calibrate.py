@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from kinlog.cli.support import JsonFlag, reports_errors, stdout
-from kinlog.session.calibration import calibrate_session
-from kinlog.session.directory import open_session
+from kinlog.cli.support import JsonFlag, emit_json, reports_errors, stdout
 
 
 @reports_errors
@@ -22,6 +19,9 @@ def calibrate_command(
     json_out: JsonFlag = False,
 ) -> None:
     """Estimate every Kinect's pose relative to the reference from the tracked skeletons."""
+    from kinlog.session.calibration import calibrate_session
+    from kinlog.session.directory import open_session
+
     session = open_session(session_dir)
     results = calibrate_session(session, reference)
     doc = {
@@ -29,7 +29,7 @@ def calibrate_command(
         "sensors": {name: fit.to_dict() for name, fit in results.items()},
     }
     if json_out:
-        print(json.dumps(doc, indent=2))
+        emit_json(doc)
         return
     for name, fit in results.items():
         t = fit.to_reference[:3, 3]

@@ -6,36 +6,39 @@ Ctrl-C keeps what finished: rerunning the same command finishes the rest.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
-from kinlog.cli.support import JsonFlag, reports_errors, stdout
-from kinlog.curate.cluster import dask_client
-from kinlog.curate.run import CurateResult, OnItem, curate
-from kinlog.curate.store import parts_dir
+from kinlog.cli.support import JsonFlag, emit_json, reports_errors, say, stderr, stdout
+
+if TYPE_CHECKING:
+    from kinlog.curate.run import CurateResult, OnItem
 
 
 @contextmanager
 def items_bar(description: str = "curating") -> Iterator[OnItem]:
-    """A rich bar on stderr of items done out of items, fed by ``curate``'s callback."""
+    """A rich bar on stderr of items done out of items, fed by ``curate``'s callback; shown
+    only when stderr is a terminal, so scripts see clean stderr."""
+    if not sys.stderr.isatty():
+        yield lambda done, total: None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     bar = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("items"),
-        TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True), transient=True,
+        TimeElapsedColumn(), TimeRemainingColumn(), console=stderr, transient=True,
     )  # fmt: skip
     task = bar.add_task(description, total=None)
 
@@ -91,15 +94,19 @@ def curate_command(
     json_out: JsonFlag = False,
 ) -> None:
     """Curate a corpus: metrics and flags per item and sensor, worst first; resumable."""
+    from kinlog.curate.cluster import dask_client
+    from kinlog.curate.run import curate
+    from kinlog.curate.store import parts_dir
+
     try:
         with dask_client(workers, scheduler) as client, items_bar() as progress:
             result = curate(corpus, output, client, rrd_dir, progress)
     except KeyboardInterrupt:
-        print(f"kinlog: interrupted; finished items are kept in {parts_dir(output.resolve())}, "
-              "run the same command again to finish", file=sys.stderr)  # fmt: skip
+        say(f"kinlog: interrupted; finished items are kept in {parts_dir(output.resolve())}, "
+            "run the same command again to finish")  # fmt: skip
         raise typer.Exit(130) from None
     if json_out:
-        print(json.dumps(result_doc(result), indent=2))
+        emit_json(result_doc(result))
         return
     stdout.print(
         f"{result.items} items in {result.rows} rows ({result.computed} measured, "

@@ -10,23 +10,18 @@ methods compare under kinlog's sensor model, not how they do on a real rig.
 
 from __future__ import annotations
 
-import json
 import shutil
-import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from kinlog.cli.support import JsonFlag, reports_errors
+from kinlog.cli.support import JsonFlag, emit_json, reports_errors, say
 from kinlog.errors import KinlogError
-from kinlog.evaluate.run import Evaluation, evaluate
-from kinlog.evaluate.truth import mocap_truth
-from kinlog.record.recorder import RecordOptions, RecordSummary, record_session
-from kinlog.session.directory import Session, open_session
-from kinlog.session.manifest import MANIFEST_NAME
-from kinlog.simulate.motion import BUILTIN_MOTIONS, builtin_motion
-from kinlog.simulate.writer import simulate_session
+
+if TYPE_CHECKING:
+    from kinlog.evaluate.run import Evaluation
+    from kinlog.record.recorder import RecordSummary
 
 RECORDED_METHODS = ("default", "average", "centre")
 
@@ -34,6 +29,8 @@ RECORDED_METHODS = ("default", "average", "centre")
 def _fresh(directory: Path) -> None:
     """Make room for a simulated session: an earlier one (a manifest and a ``truth/``
     folder, as ``kinlog simulate`` writes) is replaced; anything else is refused."""
+    from kinlog.session.manifest import MANIFEST_NAME
+
     if not directory.exists():
         return
     if not ((directory / MANIFEST_NAME).is_file() and (directory / "truth").is_dir()):
@@ -45,13 +42,20 @@ def run_demo(
     out: Path, rrd: Path, duration_s: float = 20.0, seed: int = 0
 ) -> tuple[Evaluation, RecordSummary]:
     """Simulate, evaluate every method, record the first motion; returns both results."""
+    from kinlog.evaluate.run import evaluate
+    from kinlog.evaluate.truth import mocap_truth
+    from kinlog.record.recorder import RecordOptions, record_session
+    from kinlog.session.directory import Session, open_session
+    from kinlog.simulate.motion import BUILTIN_MOTIONS, builtin_motion
+    from kinlog.simulate.writer import simulate_session
+
     sessions: list[Session] = []
     for name in BUILTIN_MOTIONS:
         directory = out / name
         _fresh(directory)
         simulate_session(directory, builtin_motion(name, duration_s, seed), seed=seed)
         sessions.append(open_session(directory))
-        print(f"simulated {name} into {directory}", file=sys.stderr)
+        say(f"simulated {name} into {directory}")
     result = evaluate(sessions)
     first = sessions[0]
     recording = record_session(
@@ -74,12 +78,10 @@ def demo_command(
     mocap, print the table, and write demo.rrd."""
     result, recording = run_demo(out, rrd, duration, seed)
     if json_out:
-        print(json.dumps(result.to_dict(), indent=2))
+        emit_json(result.to_dict())
     else:
         print(result.to_markdown())
-    first = next(iter(BUILTIN_MOTIONS))
-    print(
+    say(
         f"wrote {recording.path} ({recording.bytes / 1e6:.1f} MB, {recording.frames} frames "
-        f"of {first}): open it with rerun {recording.path}",
-        file=sys.stderr,
+        f"of {result.sessions[0].name}): open it with rerun {recording.path}"
     )

@@ -7,37 +7,33 @@ The logic is in ``kinlog.evaluate`` (resampling, alignment, metrics, tables),
 
 from __future__ import annotations
 
-import json
-import math
-import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from fusion import METHOD_NAMES, FusionConfig
-from kinlog.cli.support import JsonFlag, reports_errors
-from kinlog.config import load_config
+from kinlog.cli.support import (
+    BodyOption,
+    ConfigOption,
+    JsonFlag,
+    MethodsOption,
+    SmoothAlias,
+    emit_json,
+    fusion_config,
+    reports_errors,
+    say,
+    split_methods,
+)
 from kinlog.errors import KinlogError
-from kinlog.evaluate.plots import write_figures
-from kinlog.evaluate.run import SCORING, EvalOptions, evaluate, method_names, session_evaluators
-from kinlog.evaluate.tune import parse_grid, tune, tuned_configs, write_best
-from kinlog.session.directory import open_session
+from kinlog.evaluate.scoring import SCORING
+
+if TYPE_CHECKING:
+    from kinlog.evaluate.run import EvalOptions
 
 DEFAULT_JOINT = "KneeRight"  # the paper's Fig. 2 joint
 
 SessionsArgument = Annotated[
     list[Path], typer.Argument(help="Session directories with mocap; each is one motion.")
-]
-MethodsOption = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--methods",
-        help="Methods, repeat or comma-separate (default: all of " + ", ".join(METHOD_NAMES) + ").",
-    ),
-]
-ConfigOption = Annotated[
-    Path | None, typer.Option("--config", help="Fusion config TOML for every method.")
 ]
 MocapOption = Annotated[
     str | None, typer.Option("--mocap", help="Mocap source name (default: the first).")
@@ -46,6 +42,7 @@ AlignOption = Annotated[
     bool,
     typer.Option(
         "--align",
+        metavar="",
         help="Fit one rigid transform (no scale) from the mocap to the --align-to estimate "
         "over all frames, apply it to the mocap for every method, and report it.",
     ),
@@ -62,10 +59,6 @@ ScoreOption = Annotated[
         + ".",
     ),
 ]
-BodyOption = Annotated[
-    int | None,
-    typer.Option("--body", help="Body to fuse, as sync names it (default: the main one)."),
-]
 
 
 def _options(
@@ -76,6 +69,8 @@ def _options(
     score: str,
     joint: str | None = None,
 ) -> EvalOptions:
+    from kinlog.evaluate.run import EvalOptions
+
     if score not in SCORING:
         raise KinlogError(f"--score must be one of {', '.join(SCORING)}, not {score!r}")
     return EvalOptions(
@@ -107,26 +102,34 @@ def evaluate_command(
     ] = None,
     score: ScoreOption = "observed",
     body: BodyOption = None,
-    smooth: Annotated[
-        bool, typer.Option("--smooth", help="Also evaluate 'smoothed' (default + RTS).")
-    ] = False,
+    smooth: SmoothAlias = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Score fusion methods against mocap: 3D error, RMSE, PCK, jitter, bone-length std."""
+    from kinlog.evaluate.plots import write_figures
+    from kinlog.evaluate.run import evaluate, method_names
+    from kinlog.evaluate.tune import tuned_configs
+    from kinlog.session.directory import open_session
+
     if joint is not None and plots is None:
         raise KinlogError("--joint picks the joint of Fig. 2; give --plots DIR as well")
-    names = method_names(methods)
-    if smooth and "smoothed" not in names:
-        names = (*names, "smoothed")
+    names = method_names(split_methods(methods) or None)
+    if smooth:  # deprecated: --methods smoothed says the same
+        say("kinlog: warning: --smooth is deprecated; add smoothed to --methods")
+        if "smoothed" not in names:
+            names = (*names, "smoothed")
     configs = tuned_configs(tuned, [*names, align_to]) if tuned else {}
-    base = load_config(config) if config else FusionConfig()
+    base = fusion_config(config)
     traced = (joint or DEFAULT_JOINT) if plots else None
     options = _options(mocap, align, align_to, body, score, traced)
     result = evaluate([open_session(d) for d in sessions], names, configs, options, base)
     if plots is not None:
         for path in write_figures(result, plots):
-            print(f"wrote {path}", file=sys.stderr)
-    print(json.dumps(result.to_dict(), indent=2) if json_out else result.to_markdown())
+            say(f"wrote {path}")
+    if json_out:
+        emit_json(result.to_dict())
+    else:
+        print(result.to_markdown())
 
 
 @reports_errors
@@ -139,9 +142,7 @@ def tune_command(
         ),
     ],
     methods: MethodsOption = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", help="Fusion config TOML for the other fields.")
-    ] = None,
+    config: ConfigOption = None,
     output: Annotated[
         Path, typer.Option("-o", "--output", help="Folder for best_<method>.toml.")
     ] = Path("tuned"),
@@ -155,17 +156,22 @@ def tune_command(
 ) -> None:
     """Grid-search fusion config fields against mocap, each method on its own; write each
     method's best config as TOML and print the ranking."""
-    names = method_names(methods)
-    base = load_config(config) if config else FusionConfig()
+    import math
+
+    from kinlog.evaluate.run import method_names, session_evaluators
+    from kinlog.evaluate.tune import parse_grid, tune, write_best
+    from kinlog.session.directory import open_session
+
+    names = method_names(split_methods(methods) or None)
+    base = fusion_config(config)
     parsed = parse_grid(grid, base)
     options = _options(mocap, align, align_to, body, score)
     evaluators = session_evaluators([open_session(d) for d in sessions], options, base)
     combos = math.prod(len(values) for values in parsed.values())
-    print(
-        f"tuning {', '.join(names)} over {combos} combinations on {len(sessions)} session(s)",
-        file=sys.stderr,
-    )
+    say(f"tuning {', '.join(names)} over {combos} combinations on {len(sessions)} session(s)")
     result = tune(evaluators, names, parsed, base)
     files = write_best(result, output)
-    doc = json.dumps(result.to_dict(files), indent=2)
-    print(doc if json_out else result.to_markdown(files, top))
+    if json_out:
+        emit_json(result.to_dict(files))
+    else:
+        print(result.to_markdown(files, top))

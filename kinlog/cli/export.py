@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from fusion import METHOD_NAMES, FusionConfig
-from kinlog.cli.support import JsonFlag, reports_errors
-from kinlog.config import load_config
+from kinlog.cli.support import (
+    ConfigOption,
+    JsonFlag,
+    MethodOption,
+    PresetAlias,
+    chosen_method,
+    emit_json,
+    fusion_config,
+    reports_errors,
+    say,
+)
 from kinlog.errors import KinlogError
-from kinlog.io.export import export_parquet
-from kinlog.io.interchange import export_c3d, export_mcap, export_trc
-from kinlog.session.directory import open_session
 
 
 @reports_errors
@@ -30,25 +33,29 @@ def export_command(
         Path | None, typer.Option(help="OpenSim TRC file of the fusion grid (mm).")
     ] = None,
     c3d: Annotated[Path | None, typer.Option(help="C3D file of the fusion grid (mm).")] = None,
-    preset: Annotated[
-        str, typer.Option(help="Fusion method for the fused stream: " + ", ".join(METHOD_NAMES))
-    ] = "default",
-    config: Annotated[Path | None, typer.Option(help="Fusion config TOML.")] = None,
+    method: MethodOption = None,
+    config: ConfigOption = None,
+    preset: PresetAlias = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Export a session for tools without kinlog (Parquet, MCAP, TRC, C3D)."""
+    from kinlog.io.export import export_parquet
+    from kinlog.io.interchange import export_c3d, export_mcap, export_trc
+    from kinlog.session.directory import open_session
+
+    if parquet is None and mcap is None and trc is None and c3d is None:
+        raise KinlogError("nothing to export: give --parquet DIR, --mcap, --trc or --c3d FILE")
+    name = chosen_method(method, preset)
+    fusion = fusion_config(config)
     session = open_session(session_dir)
-    fusion_config = load_config(config) if config else FusionConfig()
     doc: dict[str, object] = {}
     if parquet is not None:
-        doc["parquet"] = export_parquet(session, parquet, preset, fusion_config)
-    for name, path, export in (("mcap", mcap, export_mcap), ("trc", trc, export_trc),
+        doc["parquet"] = export_parquet(session, parquet, name, fusion)
+    for kind, path, export in (("mcap", mcap, export_mcap), ("trc", trc, export_trc),
                                ("c3d", c3d, export_c3d)):  # fmt: skip
         if path is not None:
-            doc[name] = export(session, path, preset, fusion_config)
-    if not doc:
-        raise KinlogError("nothing to export: give --parquet DIR, --mcap, --trc or --c3d FILE")
+            doc[kind] = export(session, path, name, fusion)
     if json_out:
-        print(json.dumps(doc, indent=2))
+        emit_json(doc)
     else:
-        print(f"exported {session.manifest.name}: " + ", ".join(doc), file=sys.stderr)
+        say(f"exported {session.manifest.name}: " + ", ".join(doc))

@@ -1,8 +1,8 @@
-"""``kinlog record``: a session to one ``.rrd`` (see ``kinlog.record`` for the layout)."""
+"""``kinlog record`` and ``kinlog view``: a session to one ``.rrd`` (the layout is in
+``kinlog.record``), and a recording opened in the viewer rerun-sdk ships."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -10,14 +10,22 @@ from typing import Annotated
 
 import typer
 
-from fusion import METHOD_NAMES, FusionConfig
-from kinlog.cli.support import JsonFlag, reports_errors
-from kinlog.config import load_config
+from kinlog.cli.support import (
+    BodyOption,
+    ConfigOption,
+    JsonFlag,
+    MethodOption,
+    MethodsOption,
+    PresetAlias,
+    SmoothAlias,
+    chosen_method,
+    emit_json,
+    fusion_config,
+    reports_errors,
+    say,
+    split_methods,
+)
 from kinlog.errors import KinlogError
-from kinlog.evaluate.truth import mocap_truth
-from kinlog.record.live import LiveOptions
-from kinlog.record.recorder import RecordOptions, record_session
-from kinlog.session.directory import open_session
 
 
 @reports_errors
@@ -26,39 +34,25 @@ def record_command(
     output: Annotated[
         Path | None, typer.Option("-o", "--output", help="The .rrd file to write.")
     ] = None,
-    preset: Annotated[str, typer.Option(help="Primary method, logged with its diagnostics.")] = (
-        "default"
-    ),
-    methods: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--methods",
-            help="More methods to log (skeleton and error); repeat or "
-            "comma-separate. Known: " + ", ".join(METHOD_NAMES),
-        ),
-    ] = None,
-    config: Annotated[Path | None, typer.Option(help="Fusion config TOML.")] = None,
+    method: MethodOption = None,
+    methods: MethodsOption = None,
+    config: ConfigOption = None,
     no_diagnostics: Annotated[
-        bool, typer.Option("--no-diagnostics", help="Skeletons and errors only.")
+        bool, typer.Option("--no-diagnostics", metavar="", help="Skeletons and errors only.")
     ] = False,
-    decimate: Annotated[int, typer.Option(help="Log every Nth grid frame.")] = 1,
+    decimate: Annotated[int, typer.Option(help="Log every Nth grid frame.", min=1)] = 1,
     all_bodies: Annotated[
         bool,
-        typer.Option("--all-bodies", help="Also log every other person, under world/*/body_<id>/."),
-    ] = False,
-    smooth: Annotated[
-        bool,
         typer.Option(
-            "--smooth",
-            help="The primary method is 'smoothed' (default + RTS over the session).",
+            "--all-bodies",
+            metavar="",
+            help="Also log every other person, under world/*/body_<id>/.",
         ),
     ] = False,
-    body: Annotated[
-        int | None, typer.Option(help="Fused body id (default: the main subject).")
-    ] = None,
-    spawn: Annotated[bool, typer.Option("--spawn", help="Start a viewer and stream to it.")] = (
-        False
-    ),
+    body: BodyOption = None,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", metavar="", help="Start a viewer and stream to it.")
+    ] = False,
     connect: Annotated[
         str | None,
         typer.Option(help="Stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
@@ -67,21 +61,36 @@ def record_command(
         bool,
         typer.Option(
             "--serve",
+            metavar="",
             help="Serve the recording over gRPC on loopback until Ctrl-C; viewers may join late.",
         ),
     ] = False,
-    port: Annotated[int, typer.Option(help="Port for --spawn and --serve.")] = 9876,
+    port: Annotated[
+        int, typer.Option(help="Port for --spawn and --serve.", min=1, max=65535)
+    ] = 9876,
+    preset: PresetAlias = None,
+    smooth: SmoothAlias = False,
     json_out: JsonFlag = False,
 ) -> None:
-    """Record a session to a Rerun .rrd: sources, fused skeletons, diagnostics, errors."""
-    extra = [m for value in methods or [] for m in value.split(",") if m]
-    chosen = tuple(dict.fromkeys(["smoothed" if smooth else preset, *extra]))
+    """Record a session to a Rerun .rrd: sources, fused skeletons, diagnostics, errors.
+
+    ``--method`` is the primary method, logged with every diagnostic; ``--methods`` adds
+    methods logged with their skeleton and error."""
+    from kinlog.evaluate.truth import mocap_truth
+    from kinlog.record.live import LiveOptions
+    from kinlog.record.recorder import RecordOptions, record_session
+    from kinlog.session.directory import open_session
+
+    primary = chosen_method(method, preset, smooth)
+    chosen = tuple(dict.fromkeys([primary, *split_methods(methods)]))
+    from fusion import METHOD_NAMES
+
     unknown = [m for m in chosen if m not in METHOD_NAMES]
     if unknown:
         raise KinlogError(f"unknown method {unknown[0]!r}; known: {', '.join(METHOD_NAMES)}")
     options = RecordOptions(
         methods=chosen,
-        config=load_config(config) if config else FusionConfig(),
+        config=fusion_config(config),
         diagnostics=not no_diagnostics,
         decimate=decimate,
         body=body,
@@ -101,17 +110,16 @@ def record_command(
         "sizes": summary.sizes,
     }
     if json_out:
-        print(json.dumps(doc, indent=2))
-    else:
-        for family, size in summary.sizes.items():
-            print(f"  {family:40} {size / 1e6:9.2f} MB uncompressed", file=sys.stderr)
-        where = f"into {summary.path}" if summary.path else "live"
-        print(
-            f"recorded {summary.frames} frames ({len(summary.entities)} entities, "
-            f"{summary.bytes / 1e6:.1f} MB) {where} in {summary.seconds:.1f} s"
-            + (f"; open it with: rerun {summary.path}" if summary.path else ""),
-            file=sys.stderr,
-        )
+        emit_json(doc)
+        return
+    for family, size in summary.sizes.items():
+        say(f"  {family:40} {size / 1e6:9.2f} MB uncompressed")
+    where = f"into {summary.path}" if summary.path else "live"
+    say(
+        f"recorded {summary.frames} frames ({len(summary.entities)} entities, "
+        f"{summary.bytes / 1e6:.1f} MB) {where} in {summary.seconds:.1f} s"
+        + (f"; open it with: rerun {summary.path}" if summary.path else "")
+    )
 
 
 @reports_errors

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from kinlog.cli.support import JsonFlag, reports_errors
+from kinlog.cli.support import JsonFlag, emit_json, reports_errors, say
 from kinlog.simulate.motion import BUILTIN_MOTIONS, load_motion
-from kinlog.simulate.rig import Rig
 from kinlog.simulate.sensor import SensorModel, load_model
-from kinlog.simulate.writer import MOCAP, simulate_session
 
 _MOTION_HELP = "A built-in motion (" + "; ".join(
     f"{name}: {(fn.__doc__ or '').split(',')[0].lower()}" for name, fn in BUILTIN_MOTIONS.items()
@@ -31,7 +27,8 @@ def simulate_command(
     height: Annotated[float, typer.Option(help="Height of the Kinects, m.")] = 1.3,
     seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
     no_calibration: Annotated[bool, typer.Option(
-        "--no-calibration", help="Identity transforms and zero offsets in the manifest (the "
+        "--no-calibration", metavar="",
+        help="Identity transforms and zero offsets in the manifest (the "
         "truth only in truth/), to exercise calibration and offset estimation.")] = False,
     duration: Annotated[float | None, typer.Option(
         help="Seconds of a built-in motion (default 20); trims a BVH file.")] = None,
@@ -47,6 +44,9 @@ def simulate_command(
     json_out: JsonFlag = False,
 ) -> None:  # fmt: skip
     """Simulate Kinects on an arc watching a motion, and write a session with mocap truth."""
+    from kinlog.simulate.rig import Rig
+    from kinlog.simulate.writer import MOCAP, simulate_session
+
     started = time.perf_counter()
     sensor_model = (load_model(model) if model else SensorModel()).without(*(off or []))
     rig = Rig(sensors, arc, radius, height)
@@ -54,13 +54,13 @@ def simulate_command(
     summary = simulate_session(output, true_motion, rig, sensor_model, seed, not no_calibration)
     summary["seconds"] = round(time.perf_counter() - started, 3)
     if json_out:
-        print(json.dumps(summary, indent=2))
+        emit_json(summary)
         return
     kinects = [s for n, s in summary["sources"].items() if n != MOCAP]
     shares = {k: sum(s[k] for s in kinects) / len(kinects)
               for k in ("inferred_joints", "swapped_frames", "lost_frames")}  # fmt: skip
-    print(f"simulated {true_motion.name} ({true_motion.duration_s:.1f} s) seen by {len(kinects)} "
+    say(f"simulated {true_motion.name} ({true_motion.duration_s:.1f} s) seen by {len(kinects)} "
           f"Kinects into {output} in {summary['seconds']:.1f} s: inferred joints "
           f"{100 * shares['inferred_joints']:.1f} %, swapped frames "
           f"{100 * shares['swapped_frames']:.1f} %, lost frames "
-          f"{100 * shares['lost_frames']:.1f} %", file=sys.stderr)  # fmt: skip
+          f"{100 * shares['lost_frames']:.1f} %")  # fmt: skip

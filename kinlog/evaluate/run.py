@@ -6,13 +6,14 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from fusion import METHOD_NAMES, FusionConfig, StepResult
 from kinlog.errors import KinlogError
 from kinlog.evaluate.metrics import MethodMetrics, MethodTrace, json_number, mean_metrics
+from kinlog.evaluate.scoring import SCORING, Scoring
 from kinlog.evaluate.tables import _pct, format_cell, method_table, motion_table
 from kinlog.evaluate.truth import MAX_GAP_NS, Alignment, MocapTruth, RigidFit, mocap_truth
 from kinlog.session.calibration import calibration_error
@@ -33,24 +34,8 @@ PAPER_METHODS: tuple[str, ...] = (
 """METHOD.md's full list of method names, in its order."""
 
 
-Scoring = Literal["observed", "common", "all"]
 
 
-SCORING: dict[str, str] = {
-    "observed": "each method where it observed the joint that frame",
-    "common": "the joint-frames every evaluated method observed",
-    "all": "every estimate, predictions across frames without an observation included",
-}
-"""Which joint-frames with truth are scored. A filter carries its prediction through frames
-without an observation (an occlusion, a lost body), where the raw baselines have no estimate
-at all: ``observed`` compares each method on estimates resting on observations and reports
-the predictions apart; ``common`` scores every method on the same joint-frames; ``all``
-scores whatever a method outputs."""
-
-
-def missing_methods() -> list[str]:
-    """METHOD.md's methods that `fusion` does not implement yet."""
-    return [m for m in PAPER_METHODS if m not in METHOD_NAMES]
 
 
 def method_names(requested: Sequence[str] | None = None) -> tuple[str, ...]:
@@ -61,8 +46,6 @@ def method_names(requested: Sequence[str] | None = None) -> tuple[str, ...]:
         return tuple(sorted(METHOD_NAMES, key=lambda m: order.get(m, len(order))))
     names = tuple(dict.fromkeys(m for value in requested for m in value.split(",") if m))
     for name in names:
-        if name in missing_methods():
-            raise KinlogError(f"method {name!r} is in METHOD.md but not implemented yet")
         if name not in METHOD_NAMES:
             raise KinlogError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
     return names
@@ -267,7 +250,7 @@ class Evaluation:
         """The ``kinlog evaluate --json`` document."""
         return {
             "methods": {m: r.to_dict() for m, r in self.methods.items()},
-            "missing": missing_methods(),
+            "missing": [],  # kept for scripts: every method of the method notes is built
             "alignment": {
                 s.name: None if s.alignment is None else s.alignment.to_dict()
                 for s in self.sessions
@@ -293,8 +276,6 @@ class Evaluation:
 
     def _footnotes(self) -> list[str]:
         notes = [f"- scored: {SCORING[self.scoring]}"]
-        if missing_methods():
-            notes.append(f"- not implemented yet, not evaluated: {', '.join(missing_methods())}")
         coasting = [
             f"{m} {_pct(r.predicted.coverage)} at {format_cell(r.predicted.mean_cm)} cm"
             for m, r in self.methods.items()
