@@ -28,7 +28,14 @@ import pyarrow as pa
 
 from converters.arrow_file import ArrowReader, write_arrow
 from converters.registry import open_reader
-from converters.schema import COORDINATES, StreamMeta, positions_array, take_rows, tracking_array
+from converters.schema import (
+    COORDINATES,
+    TRACKED,
+    StreamMeta,
+    positions_array,
+    take_rows,
+    tracking_array,
+)
 from converters.skeletons import AZURE_KINECT, KINECT_V2, SkeletonModel, joint_map
 from fusion import (
     METHOD_NAMES,
@@ -50,12 +57,15 @@ from kinlog.session.association import (
     torso_centres,
 )
 from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
+from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import Manifest, SourceSpec, load_manifest, rigid_transform
 from kinlog.session.sync import SourceFrames, SyncPlan, plan_sync, source_frames
 
 # Grid frames gathered per chunk: large enough to amortise the per-chunk take, small enough
 # that a chunk of five sensors' positions stays near 1 MB.
 CHUNK_FRAMES = 1024
+FLOOR_ROWS = 20_000
+"""Rows of each sensor sampled (evenly over the session) for the floor estimate."""
 
 
 def fusion_model(models: list[SkeletonModel]) -> SkeletonModel:
@@ -289,6 +299,22 @@ class Session:
             np.array(positions),
             np.array(axes),
         )
+
+    def floor(self) -> Floor | None:
+        """The floor plane and up direction in the global frame (see ``kinlog.session.floor``),
+        estimated from the Kinects' tracked joints (every sensor, in the global frame, at
+        most ``FLOOR_ROWS`` rows of each); None where no sensor shows head and feet."""
+        positions, tracked = [], []
+        for view in self.sensors():
+            n = view.table.num_rows
+            rows = np.unique(np.linspace(0, n - 1, min(n, FLOOR_ROWS)).astype(np.int64))
+            points, states = view.gather(rows)
+            positions.append(points)
+            tracked.append(states == TRACKED)
+        self.release_pages()
+        if not positions:
+            return None
+        return estimate_floor(np.concatenate(positions), np.concatenate(tracked), self.skeleton)
 
     def method(self, name: str = "default", config: FusionConfig | None = None) -> FusionMethod:
         """Fusion method ``name`` (a METHOD.md name) built for this session: its sensors,

@@ -1,0 +1,71 @@
+"""The floor estimate: a known tilted floor recovered from skeletons standing on it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from converters.skeletons import AZURE_KINECT, KINECT_V2
+from kinlog.session.floor import Floor, estimate_floor
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _standing(n: int, up: np.ndarray, floor_point: np.ndarray, rng: np.random.Generator):
+    """n frames of a Kinect v2 skeleton: feet on the floor, head 1.7 m above, jitter 1 cm."""
+    j = KINECT_V2.n_joints
+    local = np.zeros((n, j, 3))
+    heights = {"Head": 1.7, "SpineBase": 1.0, "FootLeft": 0.0, "FootRight": 0.0,
+               "AnkleLeft": 0.08, "AnkleRight": 0.08}  # fmt: skip
+    for name, h in heights.items():
+        local[:, KINECT_V2.index(name), 1] = h
+    local[:, KINECT_V2.index("FootLeft"), 0] = -0.15
+    local[:, KINECT_V2.index("FootRight"), 0] = 0.15
+    local += rng.normal(0, 0.01, local.shape)
+    local[:, [KINECT_V2.index("FootLeft"), KINECT_V2.index("FootRight")], 1] = np.abs(
+        rng.normal(0, 0.01, (n, 2))
+    )  # soles never below the floor
+    walk = rng.uniform(-1, 1, (n, 1, 3)) * np.array([1.0, 0.0, 1.0])
+    local += walk
+    rotation = _rotation(np.cross([0.0, 1.0, 0.0], up), np.arccos(up[1] / np.linalg.norm(up)))
+    tracked = np.zeros((n, j), dtype=bool)
+    tracked[:, [KINECT_V2.index(k) for k in heights]] = True
+    return local @ rotation.T + floor_point, tracked
+
+
+def test_a_tilted_floor_is_recovered() -> None:
+    rng = np.random.default_rng(3)
+    up = np.array([0.1, 0.97, -0.2])
+    up /= np.linalg.norm(up)
+    floor_point = np.array([0.3, -1.2, 2.5])
+    positions, tracked = _standing(500, up, floor_point, rng)
+    floor = estimate_floor(positions, tracked, KINECT_V2)
+    assert floor is not None
+    assert np.degrees(np.arccos(np.clip(floor.up @ up, -1, 1))) < 1.5
+    # the floor plane passes within 2 cm of the true one, under the subject
+    assert abs((floor.origin - floor_point) @ up) < 0.02
+    heights = floor.height(positions[:, KINECT_V2.index("Head")])
+    assert abs(np.median(heights) - 1.7) < 0.03
+
+
+def test_lab_frames_are_rigid_and_put_up_on_y_or_z() -> None:
+    up = np.array([0.0, -1.0, 0.0])  # an Azure Kinect's y points down
+    floor = Floor(up, np.array([0.0, 1.0, 2.0]))
+    for z_up, axis in ((False, 1), (True, 2)):
+        transform = floor.to_lab(z_up)
+        rotation = transform[:3, :3]
+        assert np.allclose(rotation @ rotation.T, np.eye(3))
+        assert np.isclose(np.linalg.det(rotation), 1.0)  # right-handed, not mirrored
+        head = np.array([0.0, 1.0 - 1.7, 2.0])  # 1.7 m above the floor point
+        lab = rotation @ head + transform[:3, 3]
+        assert np.isclose(lab[axis], 1.7)
+        assert np.allclose(np.delete(lab, axis), 0.0)
+
+
+def test_no_estimate_without_feet() -> None:
+    positions = np.zeros((50, AZURE_KINECT.n_joints, 3))
+    tracked = np.zeros((50, AZURE_KINECT.n_joints), dtype=bool)
+    assert estimate_floor(positions, tracked, AZURE_KINECT) is None
