@@ -3,7 +3,8 @@
     python examples/fuse_two_kinects.py [OUT_DIR] [--kinect NAME=FILE --kinect NAME=FILE]
 
 Without --kinect it writes two generated KinectReader CSVs first, so it runs anywhere.
-Copy it and point it at your own files (any format `kinlog convert` reads).
+Copy it and point it at your own files (any format `kinlog convert` reads: Kinect v2 CSV or
+NTU dumps, Azure Kinect CSV or JSON, ...); the joints are whatever skeleton the files hold.
 """
 
 from __future__ import annotations
@@ -29,17 +30,18 @@ def main() -> None:
             path = args.out / f"kinect{i}.csv"
             write_kinect_csv(path, wave_motion(300, seed=3, noise_seed=i))
             kinects.append((f"kinect{i}", path))
-    session = kinlog.create_session(args.out / "session", kinects)
-    report = session.plan().report()
-    print(f"grid: {report['grid']['frames']} frames at {report['grid']['rate_hz']:.1f} Hz")
-    noise, fused = [], []
-    for _, result in session.fuse("default"):
-        noise.append(result.noise)  # (sensors, joints) variance each observation got
-        fused.append(result.position)
-    noise = np.array(noise)
-    for s, (name, _) in enumerate(kinects):
+    capture = kinlog.create_session(args.out / "session", kinects)
+    grid = capture.sync_report()["grid"]
+    print(f"grid: {grid['frames']} frames at {grid['rate_hz']:.1f} Hz")  # type: ignore[index]
+    fused = capture.fuse("default", diagnostics=True)
+    noise = fused.diagnostics["noise"]  # (frames, sensors, joints): variance each observation got
+    for s, name in enumerate(capture.sensors):
         print(f"{name}: median noise {np.nanmedian(noise[:, s]) ** 0.5 * 100:.1f} cm (std)")
-    print(f"fused {len(fused)} frames; last SpineBase at {np.round(fused[-1][0], 3)} m")
+    root = fused.joints[0]
+    print(
+        f"fused {len(fused)} frames of {len(fused.joints)} joints; "
+        f"last {root} at {np.round(fused.position[-1, 0], 3)} m"
+    )
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 `kinlog export SESSION --parquet DIR` writes sources/<name>.parquet, fused.parquet and
 diagnostics.parquet. This script does that, then reads them with pandas (pip install
 pandas): the fused joints as x/y/z columns per joint, and per sensor how often its view of
-each joint voted "moved".
+each joint voted "moved". It works for any skeleton (Kinect v2's 25 joints, the Azure
+Kinect's 32): joint names come from the files' metadata.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 import kinlog
-from kinlog.io.export import export_parquet
 
 
 def wide_positions(fused: pd.DataFrame, joints: list[str]) -> pd.DataFrame:
@@ -29,24 +29,31 @@ def wide_positions(fused: pd.DataFrame, joints: list[str]) -> pd.DataFrame:
     return pd.DataFrame(xyz.reshape(len(fused), -1), index=fused["timestamp_ns"], columns=columns)
 
 
+def named(joints: list[str], *wanted: str) -> list[str]:
+    """The joints among ``joints`` spelled like ``wanted`` in any convention (Kinect v2's
+    ``WristRight``, the Azure Kinect's ``WRIST_RIGHT``)."""
+    key = {j.replace("_", "").lower(): j for j in joints}
+    return [key[w.replace("_", "").lower()] for w in wanted if w.replace("_", "").lower() in key]
+
+
 def main() -> None:
     session_dir = Path(sys.argv[1])
     export_dir = Path(sys.argv[2]) if len(sys.argv) > 2 else session_dir / "parquet"
-    export_parquet(kinlog.open_session(session_dir), export_dir)
+    kinlog.open_session(session_dir).export(export_dir)
     # From here on only the Parquet files: what a collaborator without kinlog has.
     meta = json.loads(pq.read_schema(export_dir / "fused.parquet").metadata[b"kinlog"])
     joints = meta["skeleton"]["joints"]
     fused = wide_positions(pd.read_parquet(export_dir / "fused.parquet"), joints)
-    print(
-        f"fused: {len(fused)} frames of {len(joints)} joints; mean height of the head "
-        f"{fused[('Head', 'y')].mean():.3f} m"
-    )
+    head = named(joints, "Head")[0]
+    print(f"fused: {len(fused)} frames of {len(joints)} joints ({meta['skeleton']['name']})")
+    print(f"mean position of {head}: {fused[head].mean().round(3).to_dict()} m")
     diag_meta = json.loads(pq.read_schema(export_dir / "diagnostics.parquet").metadata[b"kinlog"])
     diag = pd.read_parquet(export_dir / "diagnostics.parquet")
     vote = np.stack(diag["vote"].map(np.stack).to_numpy())  # (frames, sensors, joints)
     moved = pd.DataFrame((vote == 1).mean(axis=0), index=diag_meta["sensors"], columns=joints)
     print("share of frames voting 'moved', per sensor (rows) and joint:")
-    print(moved[["SpineBase", "WristRight", "KneeLeft"]].round(3).to_string())
+    shown = named(joints, "SpineBase", "Pelvis", "WristRight", "KneeLeft")
+    print(moved[shown].round(3).to_string())
 
 
 if __name__ == "__main__":

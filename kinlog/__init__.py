@@ -1,10 +1,11 @@
 """kinlog: multi-sensor skeleton capture, from capture files to fused, logged recordings.
 
-The notebook API (see the README's "From Python"): ``kinlog.open_session(DIR)`` gives a
-`Session`; ``session.fuse_all(method)`` returns the fused state as named arrays in memory,
-``session.run(methods)`` streams every method's results a block of grid frames at a time,
-``kinlog.evaluate_sessions`` scores methods against mocap and ``kinlog.record_session`` writes
-a Rerun recording. Nothing is written to disk unless a call says so.
+The notebook API (``kinlog.api``; the README's "From Python"): ``kinlog.open_session(DIR)``
+gives a `Capture`, whose ``fuse(method)`` returns the fused state as named arrays in memory
+(`FusedResult`, with ``to_arrow()`` and ``to_pandas()``), ``run(methods)`` streams every
+method's results a block of grid frames at a time, ``evaluate()`` scores methods against the
+mocap and ``record(path)`` writes a Rerun recording. Nothing is written to disk unless a
+call says so.
 
 Importing ``kinlog`` is light: the session machinery (numpy, pyarrow, scipy) loads on first
 use of one of these names.
@@ -16,35 +17,19 @@ from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from kinlog.evaluate.run import evaluate as evaluate_sessions
-    from kinlog.record.recorder import record_session
-    from kinlog.session.directory import (
-        FusedResult,
-        Session,
-        SessionBlock,
-        create_session,
-        open_session,
-    )
+    from kinlog.api import Capture, create_session, open_session
+    from kinlog.io.result import FusedResult
+    from kinlog.session.directory import SessionBlock
 
 _LAZY = {
-    "Session": "kinlog.session.directory",
+    "Capture": "kinlog.api",
+    "open_session": "kinlog.api",
+    "create_session": "kinlog.api",
+    "FusedResult": "kinlog.io.result",
     "SessionBlock": "kinlog.session.directory",
-    "FusedResult": "kinlog.session.directory",
-    "create_session": "kinlog.session.directory",
-    "open_session": "kinlog.session.directory",
-    "evaluate_sessions": ("kinlog.evaluate.run", "evaluate"),
-    "record_session": "kinlog.record.recorder",
 }
 
-__all__ = [
-    "FusedResult",
-    "Session",
-    "SessionBlock",
-    "create_session",
-    "evaluate_sessions",
-    "open_session",
-    "record_session",
-]
+__all__ = ["Capture", "FusedResult", "SessionBlock", "create_session", "open_session"]
 
 
 def __getattr__(name: str) -> Any:
@@ -52,7 +37,6 @@ def __getattr__(name: str) -> Any:
     target = _LAZY.get(name)
     if target is None:
         raise AttributeError(f"module 'kinlog' has no attribute {name!r}")
-    module, attr = target if isinstance(target, tuple) else (target, name)
-    value = getattr(import_module(module), attr)
+    value = getattr(import_module(target), name)
     globals()[name] = value
     return value

@@ -304,7 +304,8 @@ def test_inspect_session_json(small_session: Path) -> None:
 
 def test_fuse_smooth_writes_the_smoothed_track(small_session: Path, tmp_path: Path) -> None:
     out = tmp_path / "smooth.arrow"
-    result = runner.invoke(app, ["fuse", str(small_session), "-o", str(out), "--method", "smoothed"])
+    args = ["fuse", str(small_session), "-o", str(out), "--method", "smoothed"]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     smoothed = [r.position for _, r in open_session(small_session).fuse("smoothed")]
     forward = [r.position for _, r in open_session(small_session).fuse("default")]
