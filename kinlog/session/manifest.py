@@ -113,6 +113,7 @@ class Manifest:
     def save(self, directory: Path) -> None:
         """Write ``session.toml`` atomically."""
         doc = {
+            "manifest_version": MANIFEST_VERSION,
             "name": self.name,
             "reference": self.reference,
             "kinlog_version": self.kinlog_version or kinlog_version(),
@@ -120,6 +121,29 @@ class Manifest:
         }
         with atomic_path(directory / MANIFEST_NAME) as tmp:
             tmp.write_text(tomli_w.dumps(doc))
+
+
+MANIFEST_VERSION = 2
+"""The manifest format written now. 1: kinlog 0.1.0 (no ``manifest_version`` key); 2: the
+key added. Older manifests are migrated on read (`migrate_manifest`), never rewritten unless
+a command saves the manifest; a newer one is refused with a clear message."""
+
+
+def migrate_manifest(doc: dict[str, Any], where: str) -> dict[str, Any]:
+    """``doc`` brought to `MANIFEST_VERSION` (see ``CHANGELOG.md`` for each step)."""
+    version = doc.get("manifest_version", 1)
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise KinlogError(f"{where}: field 'manifest_version' must be a positive integer")
+    if version > MANIFEST_VERSION:
+        raise KinlogError(
+            f"{where}: manifest version {version} is newer than this kinlog reads "
+            f"({MANIFEST_VERSION}); upgrade kinlog"
+        )
+    doc = dict(doc)
+    if version == 1:  # 0.1.0 -> 2: same fields, the version key added
+        version = 2
+    doc["manifest_version"] = version
+    return doc
 
 
 def load_manifest(directory: Path) -> Manifest:
@@ -148,6 +172,7 @@ def _field(doc: dict[str, Any], key: str, kind: type, where: str) -> Any:
 def parse_manifest(doc: dict[str, Any], path: Path) -> Manifest:
     """A validated manifest from its TOML document."""
     where = str(path)
+    doc = migrate_manifest(doc, where)
     sources = []
     for i, raw in enumerate(_field(doc, "sources", list, where)):
         at = f"{where}: sources[{i}]"
