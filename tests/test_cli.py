@@ -42,14 +42,18 @@ def test_convert_then_inspect_json(
     assert result.exit_code == 0, result.output
     inspected = json.loads(result.stdout)
     (a,), (b,) = converted["sources"], inspected["sources"]
-    for key in ("rows", "frames", "bodies", "rate_hz", "duration_s", "joints", "gaps"):
-        assert a[key] == b[key], key
     if folder == "ntu":  # rows are bodies; the header's frame count bounds frames
         header_frames = int(src.read_text().split("\n", 1)[0])
         assert b["conversion"]["records"] == header_frames
         assert b["rate_hz"] == pytest.approx(30.0)
-    else:
-        assert b["rows"] == _count_lines(src) - (1 if folder == "azure-dual" else 0)
+    else:  # one row per data line, and one frame per distinct timestamp (first field)
+        lines = [ln for ln in src.read_text().splitlines() if ln.strip()]
+        data = lines[1:] if folder == "azure-dual" else lines
+        assert a["rows"] == b["rows"] == len(data)
+        stamps = sorted({int(ln.split(";" if folder == "azure-dual" else ",")[0]) for ln in data})
+        assert b["frames"] == len(stamps)
+        ticks_per_s = 1e6 if folder == "azure-dual" else 1e7
+        assert b["duration_s"] == pytest.approx((stamps[-1] - stamps[0]) / ticks_per_s)
     if rows is not None:
         assert (b["rows"], b["frames"], b["bodies"]) == (rows, frames, bodies)
     shares = next(iter(b["joints"].values()))

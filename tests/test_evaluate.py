@@ -21,7 +21,7 @@ from converters.arrow_file import write_arrow
 from converters.base import ConversionReport
 from converters.schema import StreamMeta, build_batch, make_schema
 from converters.skeletons import KINECT_V2, SkeletonModel
-from fusion import METHOD_NAMES, FusionConfig, make_method
+from fusion import FusionConfig, make_method
 from kinlog.cli import app
 from kinlog.errors import KinlogError
 from kinlog.evaluate.run import EvalOptions, SessionEvaluation, SessionEvaluator
@@ -47,7 +47,6 @@ METHOD_MD = (
     "gated",
     "smoothed",
 )
-MISSING = [m for m in METHOD_MD if m not in METHOD_NAMES]
 
 
 def sample_times(n: int, rate_hz: float) -> np.ndarray:
@@ -348,8 +347,8 @@ def test_cli_evaluate_json_and_markdown(tmp_path: Path) -> None:
     result = runner.invoke(app, ["evaluate", str(session), "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
-    assert list(doc["methods"]) == [m for m in METHOD_MD if m in METHOD_NAMES]
-    assert doc["missing"] == MISSING
+    assert list(doc["methods"]) == list(METHOD_MD)  # every method of the method, in order
+    assert doc["missing"] == []  # kept for scripts; every method is built
     for metrics in doc["methods"].values():
         assert 0.0 < metrics["mean_cm"] < 5.0 and metrics["std_cm"] > 0.0
         assert set(metrics["per_joint_cm"]) == {KINECT_V2.joints[j] for j in KINECT_V2.evaluation}
@@ -365,7 +364,7 @@ def test_cli_evaluate_json_and_markdown(tmp_path: Path) -> None:
         "centre",
         "average",
     ]
-    assert any("not implemented yet" in line for line in lines) == bool(doc["missing"])
+    assert not any("not implemented yet" in line for line in lines)
 
 
 def test_cli_evaluate_several_sessions_aggregates_and_plots(tmp_path: Path) -> None:
@@ -401,7 +400,7 @@ def test_cli_evaluate_several_sessions_aggregates_and_plots(tmp_path: Path) -> N
     ("args", "message"),
     [
         (["--methods", "kalman"], "unknown method 'kalman'"),
-        *[(["--methods", m], "not implemented yet") for m in MISSING[:1]],
+        (["--methods", "centre,kalman"], "unknown method 'kalman'"),
         (["--plots", "PLOTS", "--joint", "Elbow"], "unknown joint 'Elbow'"),
         (["--joint", "KneeLeft"], "--plots"),
     ],
@@ -449,7 +448,6 @@ def test_predicted_only_frames_are_scored_apart(
     assert centre_kf.predicted.coverage == pytest.approx(15 / 90)
 
 
-@pytest.mark.skipif("smoothed" not in METHOD_NAMES, reason="no smoothed method yet")
 def test_smoothed_is_scored_on_its_smoothed_track(tmp_path: Path) -> None:
     """The oracle: the smoothed track from fusion itself, scored by hand against the line."""
     times = sample_times(60, KINECT_HZ)

@@ -26,7 +26,9 @@ from kinlog.cli.support import (
 from kinlog.errors import KinlogError
 
 session_app = typer.Typer(
-    help="Capture sessions: several sources on one clock.", no_args_is_help=True
+    help="Capture sessions: several sources on one clock.",
+    no_args_is_help=True,
+    rich_markup_mode=None,
 )
 
 
