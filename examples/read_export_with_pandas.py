@@ -24,7 +24,7 @@ import kinlog
 
 def wide_positions(fused: pd.DataFrame, joints: list[str]) -> pd.DataFrame:
     """One row per frame, columns (joint, axis), from the nested J x 3 position lists."""
-    xyz = np.stack(fused["positions"].map(np.stack).to_numpy())  # (frames, joints, 3)
+    xyz = np.stack([np.stack(list(row)) for row in fused["positions"]])  # (frames, joints, 3)
     columns = pd.MultiIndex.from_product([joints, ["x", "y", "z"]])
     return pd.DataFrame(xyz.reshape(len(fused), -1), index=fused["timestamp_ns"], columns=columns)
 
@@ -46,10 +46,11 @@ def main() -> None:
     fused = wide_positions(pd.read_parquet(export_dir / "fused.parquet"), joints)
     head = named(joints, "Head")[0]
     print(f"fused: {len(fused)} frames of {len(joints)} joints ({meta['skeleton']['name']})")
-    print(f"mean position of {head}: {fused[head].mean().round(3).to_dict()} m")
+    mean = fused[head].to_numpy().mean(axis=0)
+    print(f"mean position of {head}: x {mean[0]:.3f}, y {mean[1]:.3f}, z {mean[2]:.3f} m")
     diag_meta = json.loads(pq.read_schema(export_dir / "diagnostics.parquet").metadata[b"kinlog"])
     diag = pd.read_parquet(export_dir / "diagnostics.parquet")
-    vote = np.stack(diag["vote"].map(np.stack).to_numpy())  # (frames, sensors, joints)
+    vote = np.stack([np.stack(list(row)) for row in diag["vote"]])  # (frames, sensors, joints)
     moved = pd.DataFrame((vote == 1).mean(axis=0), index=diag_meta["sensors"], columns=joints)
     print("share of frames voting 'moved', per sensor (rows) and joint:")
     shown = named(joints, "SpineBase", "Pelvis", "WristRight", "KneeLeft")

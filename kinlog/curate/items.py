@@ -12,7 +12,8 @@ from converters.registry import FORMATS, REFUSED
 from kinlog.errors import USER_ERRORS
 from kinlog.session.manifest import MANIFEST_NAME
 
-SESSION, FILE = "session", "file"
+SESSION: Literal["session"] = "session"
+FILE: Literal["file"] = "file"
 """The two kinds of item: a session directory, or a capture file."""
 
 SUFFIXES = frozenset(s for f in FORMATS.values() for s in f.suffixes) | frozenset(REFUSED)

@@ -82,12 +82,11 @@ def mean_metrics(runs: Sequence[MethodMetrics]) -> MethodMetrics:
 
 def _mean_stats(stats: Sequence[Stats]) -> Stats:
     columns = list(zip(*stats, strict=True))
-    return Stats(
-        *(
-            int(sum(c)) if name == "samples" else _mean(c)
-            for name, c in zip(Stats._fields, columns, strict=True)
-        )
-    )
+    values: dict[str, Any] = {
+        name: int(sum(c)) if name == "samples" else _mean(c)
+        for name, c in zip(Stats._fields, columns, strict=True)
+    }
+    return Stats(**values)
 
 
 def _mean(values: Sequence[float]) -> float:
@@ -151,7 +150,8 @@ def _stats(
 ) -> Stats:
     """Stats from the error moments (m) and the counts within the PCK thresholds."""
     if not count:
-        return Stats(*[math.nan] * 5, jitter, 0, 0.0 if truth_samples else math.nan)  # type: ignore[arg-type]
+        nan = math.nan
+        return Stats(nan, nan, nan, nan, nan, jitter, 0, 0.0 if truth_samples else nan)
     pck5, pck10 = (float(w) / count for w in within)
     rmse = 100.0 * math.sqrt(mean_m * mean_m + std_m * std_m)
     return Stats(

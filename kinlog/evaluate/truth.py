@@ -97,7 +97,7 @@ class MocapTruth:
     @property
     def mapped(self) -> np.ndarray:
         """(J,) bool: the fused joint has mocap points behind it."""
-        return self.weights.any(axis=1)
+        return np.asarray(self.weights.any(axis=1))
 
     @property
     def unmapped(self) -> list[str]:
@@ -195,7 +195,7 @@ class RigidFit:
         d = np.sign(np.linalg.det(vt.T @ u.T))
         rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
         centred = self.squares - self.n * (mean_src @ mean_src + mean_dst @ mean_dst)
-        residual = max(centred - 2.0 * float(np.trace(rot @ cross)), 0.0) / self.n
+        residual = max(float(centred) - 2.0 * float(np.trace(rot @ cross)), 0.0) / self.n
         matrix = np.eye(4)
         matrix[:3, :3], matrix[:3, 3] = rot, mean_dst - rot @ mean_src
         return Alignment(matrix, reference, self.n, 100.0 * math.sqrt(residual))

@@ -72,7 +72,8 @@ def parse_grid(specs: Sequence[str], base: FusionConfig | None = None) -> Grid:
             raise KinlogError(f"--grid: key {key!r} given twice")
         parsed = tuple(dict.fromkeys(_parse_value(key, v) for v in values.split(",")))
         for value in parsed:
-            dataclasses.replace(base, **{key: value})  # FusionError if out of range
+            changed: dict[str, Any] = {key: value}
+            dataclasses.replace(base, **changed)  # FusionError if out of range
         grid[key] = parsed
     if not grid:
         raise KinlogError("give at least one --grid KEY=V1,V2,...")
@@ -82,7 +83,9 @@ def parse_grid(specs: Sequence[str], base: FusionConfig | None = None) -> Grid:
 def grid_configs(base: FusionConfig, grid: Grid) -> list[tuple[dict[str, GridValue], FusionConfig]]:
     """Every combination of the grid's values, in grid order, with ``base`` supplying the rest."""
     keys = list(grid)
-    combos = [dict(zip(keys, values, strict=True)) for values in itertools.product(*grid.values())]
+    combos: list[dict[str, Any]] = [
+        dict(zip(keys, values, strict=True)) for values in itertools.product(*grid.values())
+    ]
     return [(combo, dataclasses.replace(base, **combo)) for combo in combos]
 
 

@@ -107,7 +107,7 @@ def wave_motion(
     tracking = np.full(positions.shape[:3], 2, dtype=np.uint8)
     inferred = rng.random(tracking.shape) < 0.02
     tracking[inferred] = 1
-    positions[inferred] += rng.normal(0.0, 0.03, (int(inferred.sum()), 3))
+    positions[inferred] += rng.normal(0.0, 0.03, (int(np.count_nonzero(inferred)), 3))
     present = np.ones((n_frames, n_bodies), dtype=bool)
     if n_bodies > 1:
         present[n_frames // 3 : n_frames // 2, 1:] = False

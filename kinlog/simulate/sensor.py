@@ -4,10 +4,11 @@ label swaps, body losses, drops and clocks (each failure a switch of SensorModel
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -136,14 +137,16 @@ class SensorModel:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
+            value: Any = getattr(self, f.name)
             kind = {"bool": bool, "int": int}.get(str(f.type), float)
             if kind is float and isinstance(value, int) and not isinstance(value, bool):
                 object.__setattr__(self, f.name, float(value))
             elif not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
                 raise KinlogError(f"sensor model {f.name!r} must be {kind.__name__}, "
                                   f"not {value!r}")  # fmt: skip
-            elif kind is not bool and (value < 0 or not np.isfinite(value)):
+            elif kind is not bool and not (
+                cast(float, value) >= 0 and math.isfinite(cast(float, value))
+            ):
                 raise KinlogError(f"sensor model {f.name!r} must be >= 0, not {value!r}")
         if self.swap_probability > 1 or self.drop_rate >= 1 or self.rate_hz <= 0:
             raise KinlogError("sensor model: swap_probability must be <= 1, drop_rate < 1 and "
