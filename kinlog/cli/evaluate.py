@@ -20,6 +20,7 @@ from kinlog.cli.support import (
     SmoothAlias,
     emit_json,
     fusion_config,
+    progress,
     reports_errors,
     say,
     split_methods,
@@ -122,7 +123,9 @@ def evaluate_command(
     base = fusion_config(config)
     traced = (joint or DEFAULT_JOINT) if plots else None
     options = _options(mocap, align, align_to, body, score, traced)
-    result = evaluate([open_session(d) for d in sessions], names, configs, options, base)
+    opened = [open_session(d) for d in sessions]
+    with progress("evaluating", len(opened), unit="sessions", delay_s=0.5) as update:
+        result = evaluate(opened, names, configs, options, base, on_session=update)
     if plots is not None:
         for path in write_figures(result, plots):
             say(f"wrote {path}")

@@ -3,7 +3,7 @@ the metrics and the frame contract)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
@@ -338,12 +338,18 @@ def evaluate(
     configs: Mapping[str, FusionConfig] | None = None,
     options: EvalOptions = EvalOptions(),
     base: FusionConfig | None = None,
+    on_session: Callable[[int], None] | None = None,
 ) -> Evaluation:
     """Evaluate ``methods`` (default: all implemented) on every session, each method with
     ``configs[method]``, else ``base`` (default ``FusionConfig()``); the alignment reference's
-    estimate likewise."""
+    estimate likewise. ``on_session(done)`` is called after each session (progress)."""
     configs, base = configs or {}, base or FusionConfig()
     chosen = {m: configs.get(m, base) for m in method_names(methods)}
     align_config = configs.get(options.align_to or "", base)
     evaluators = session_evaluators(sessions, options, align_config)
-    return Evaluation([e.run(chosen) for e in evaluators], options.scoring)
+    results = []
+    for done, evaluator in enumerate(evaluators, 1):
+        results.append(evaluator.run(chosen))
+        if on_session is not None:
+            on_session(done)
+    return Evaluation(results, options.scoring)
