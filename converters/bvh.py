@@ -8,6 +8,10 @@ in any order: the rotation channels compose in the order listed (``Zrotation Xro
 Yrotation`` is R = Rz Rx Ry, so the last listed axis acts first on the child's offset).
 A joint's position channels *replace* its OFFSET on those axes, as Blender and PyMO read
 them: files whose root OFFSET and root position both hold the standing height stay upright.
+Some exporters (iClone) write a root's position channels as a displacement *from* its
+OFFSET instead (the OFFSET holding the hip height, the Yposition near zero): then, judged on
+the first chunk, they are added to it (:meth:`Hierarchy.added_columns`), else the feet would
+sink the OFFSET's height below the floor.
 
 Forward kinematics runs vectorised over the frames of a chunk (one numpy pass per joint),
 so memory is bounded by ``batch_rows`` whatever the file's length. End Sites become joints
@@ -15,8 +19,10 @@ named ``<parent>_end``. Rows carry global positions in metres and global joint o
 (w, x, y, z), tracking state 2 everywhere (mocap semantics: present).
 
 Units are rarely stated: the ``units`` option names them (m, cm, mm, inch, cmu, or a factor
-in metres per file unit), else they are inferred from the rest pose's height (see
-:func:`resolve_units`). A leading reference T-pose frame is kept and flagged in the report.
+in metres per file unit), else they are inferred from the stature: the rest pose's height, or
+a standing frame's when no unit makes the rest pose an adult (see :func:`resolve_units`). A
+leading reference pose (a T-pose, or the rest pose itself: every joint rotation zero, as DAZ
+exports start) is kept and flagged in the report.
 """
 
 from __future__ import annotations
@@ -52,10 +58,13 @@ UNITS: dict[str, float] = {
     "cmu": 0.056444,
 }
 
-STATURE_RANGE_M = (1.3, 1.9)
-"""Top-to-bottom joint extent of an adult's rest pose, m. People stand 1.5-1.9 m tall, but
-the lowest joint (ankle or toe) sits a few cm above the floor and the head's last joint below
-the crown, so the extent runs up to about 15 % short of the stature."""
+STATURE_RANGE_M = (1.4, 2.1)
+"""Stature of an adult, m, rigs of tall characters included."""
+EXTENT_SHORT = 0.9
+"""The top-to-bottom joint extent of a standing pose is up to 10 % short of the stature (the
+lowest joint, ankle or toe, above the floor; the head's last joint below the crown): the
+extents accepted are ``EXTENT_SHORT * STATURE_RANGE_M[0]`` to ``STATURE_RANGE_M[1]``."""
+ADDED_OFFSET_SHARE = 0.05  # an OFFSET this share of the rest height is sizeable (see above)
 
 # A leading frame is a reference T-pose when its pose (root removed) jumps to the next frame
 # by more than this many times the largest of the following steps, and its horizontal span
@@ -166,8 +175,41 @@ class Hierarchy:
         offsets = [np.array(j.offset) for j in self.joints]
         return forward_kinematics(self.parents, offsets, [None] * len(offsets), 1)[0][0]
 
-    def forward_kinematics(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Global positions ``(F, J, 3)`` (file units) and rotations of ``(F, channels)``."""
+    def added_columns(self, values: np.ndarray) -> frozenset[int]:
+        """Position channels (columns of ``values (F, channels)``) that are displacements from
+        the joint's OFFSET rather than replacements of it: those of a root whose OFFSET holds
+        a height (over :data:`ADDED_OFFSET_SHARE` of the rest pose's) while its Yposition
+        values stay near zero (median under a quarter of it), as iClone writes them."""
+        height = float(np.ptp(self.rest_positions()[:, 1]))
+        added, column = set(), 0
+        for joint in self.joints:
+            columns = range(column, column + len(joint.channels))
+            column += len(joint.channels)
+            if joint.parent >= 0 or "Yposition" not in joint.channels or not len(values):
+                continue
+            lift = joint.offset[1]
+            y = values[:, columns[joint.channels.index("Yposition")]]
+            if abs(lift) > ADDED_OFFSET_SHARE * height and np.median(np.abs(y)) < 0.25 * abs(lift):
+                added.update(c for c, ch in zip(columns, joint.channels, strict=True)
+                             if ch.endswith("position"))  # fmt: skip
+        return frozenset(added)
+
+    def zero_rotations(self, row: np.ndarray) -> bool:
+        """True when a frame's ``row (channels,)`` turns no joint below the roots: the rest
+        pose itself (a reference frame some exporters write first)."""
+        column, turns = 0, []
+        for joint in self.joints:
+            for channel in joint.channels:
+                if joint.parent >= 0 and channel.endswith("rotation"):
+                    turns.append(row[column])
+                column += 1
+        return bool(turns) and bool(np.all(np.abs(turns) < 1e-6))
+
+    def forward_kinematics(
+        self, values: np.ndarray, added: frozenset[int] = frozenset()
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Global positions ``(F, J, 3)`` (file units) and rotations of ``(F, channels)``;
+        the position channels of ``added`` add to the OFFSET instead of replacing it."""
         translations: list[np.ndarray] = []
         rotations: list[np.ndarray | None] = []
         column = 0
@@ -176,13 +218,13 @@ class Hierarchy:
             rotation = None
             for channel in joint.channels:
                 axis, angles = _AXES[channel[0]], values[:, column]
-                column += 1
                 if channel.endswith("position"):
                     local = np.broadcast_to(local, (len(values), 3)).copy()
-                    local[:, axis] = angles
+                    local[:, axis] = angles + (joint.offset[axis] if column in added else 0.0)
                 else:
                     step = axis_rotation(axis, np.radians(angles))
                     rotation = step if rotation is None else rotation @ step
+                column += 1
             translations.append(local)
             rotations.append(rotation)
         return forward_kinematics(self.parents, translations, rotations, len(values))
@@ -323,14 +365,17 @@ def parse_header(reader: TextReader) -> tuple[Hierarchy, int, float]:
     return Hierarchy(_unique_names(joints, reader)), int(n_frames), frame_time
 
 
-def resolve_units(units: str | float | None, rest: np.ndarray,
-                  path: Path) -> tuple[float, str]:  # fmt: skip
+def resolve_units(units: str | float | None, rest: np.ndarray, path: Path,
+                  frames: np.ndarray | None = None) -> tuple[float, str]:  # fmt: skip
     """Metres per file unit, and a report note saying where it came from.
 
     ``units``: a name of :data:`UNITS`, a factor (number, or a number as text), or None to
-    infer: the unit whose rest-pose height (top-to-bottom joint extent, ``rest`` ``(J, 3)``
-    in file units) falls in :data:`STATURE_RANGE_M`, nearest the middle; if none does, the
-    nearest to that range, with a warning in the note.
+    infer it from the stature. The stature is measured as the top-to-bottom joint extent of
+    the rest pose (``rest`` ``(J, 3)``, file units), else of the most upright of ``frames``
+    ``(F, J, 3)`` (a standing frame, when the rest pose is not standing); the unit chosen
+    makes it an adult's (:data:`STATURE_RANGE_M`, the extent up to :data:`EXTENT_SHORT`
+    short of it), nearest the middle. When no unit does for either, the nearest to that
+    range, with a warning in the note.
     """
     if units is not None:
         factor = UNITS.get(str(units).lower())
@@ -343,29 +388,36 @@ def resolve_units(units: str | float | None, rest: np.ndarray,
                 raise ConversionError(path, f"unknown units {units!r}: give one of "
                                       f"{', '.join(UNITS)} or metres per file unit")  # fmt: skip
         return factor, f"units {units} given: {factor:g} m per file unit"
-    height = float(np.ptp(rest[:, 1]))
-    if height <= 0:
+    heights = [("rest pose", float(np.ptp(rest[:, 1])))]
+    if frames is not None and len(frames):
+        heights.append(("most upright frame", float(np.ptp(frames[..., 1], axis=-1).max())))
+    if heights[0][1] <= 0:
         raise ConversionError(path, "cannot infer units: the rest pose has no height; "
                               "give the units option (--units)")  # fmt: skip
-    low, high = STATURE_RANGE_M
+    low, high = EXTENT_SHORT * STATURE_RANGE_M[0], STATURE_RANGE_M[1]
     middle = np.sqrt(low * high)
 
-    def score(item: tuple[str, float]) -> tuple[float, float]:
-        metres = height * item[1]
+    def score(height: float, factor: float) -> tuple[float, float]:
+        metres = height * factor
         return max(np.log(low / metres), np.log(metres / high), 0.0), abs(np.log(metres / middle))
 
-    name, factor = min(UNITS.items(), key=score)
-    note = f"units inferred as {name} ({factor:g} m): rest-pose height {height * factor:.2f} m"
-    if score((name, factor))[0] > 0:
-        note += (f", outside the {low}-{high} m of an adult: check it, or give the units "
-                 "option (--units)")  # fmt: skip
+    # Per measure in order, the best unit; the first measure an adult's unit fits wins.
+    best = [min((score(h, f), name, f, h, where) for name, f in UNITS.items())
+            for where, h in heights if h > 0]  # fmt: skip
+    fitting = [b for b in best if b[0][0] == 0]
+    (_, name, factor, height, where) = fitting[0] if fitting else best[0]
+    note = f"units inferred as {name} ({factor:g} m): {where} height {height * factor:.2f} m"
+    if not fitting:
+        note += (f", outside the {STATURE_RANGE_M[0]}-{STATURE_RANGE_M[1]} m of an adult: "
+                 "check it, or give the units option (--units)")  # fmt: skip
     return factor, note
 
 
-def leading_tpose(positions: np.ndarray, root: int = 0) -> bool:
-    """True when frame 0 of ``positions (F, J, 3)`` (metres, y up) is a reference T-pose:
-    arms spread (horizontal span near the height) and a jump to frame 1 far larger than
-    any of the following steps. Needs three frames."""
+def leading_tpose(positions: np.ndarray, root: int = 0, rest_pose: bool = False) -> bool:
+    """True when frame 0 of ``positions (F, J, 3)`` (metres, y up) is a reference pose:
+    a jump to frame 1 far larger than any of the following steps, and either arms spread
+    (a T-pose: horizontal span near the height) or ``rest_pose`` (frame 0 turns no joint,
+    the hierarchy's own pose whatever it is). Needs three frames."""
     if len(positions) < 3:
         return False
     pose = positions[: TPOSE_STEPS + 2] - positions[: TPOSE_STEPS + 2, root : root + 1]
@@ -375,7 +427,7 @@ def leading_tpose(positions: np.ndarray, root: int = 0) -> bool:
     span = np.linalg.norm(flat[:, None] - flat[None], axis=2).max()
     height = np.ptp(first[:, 1])
     return bool(steps[0] > TPOSE_JUMP_FACTOR * steps[1:].max()
-                and span >= TPOSE_SPAN_RATIO * height)  # fmt: skip
+                and (rest_pose or span >= TPOSE_SPAN_RATIO * height))  # fmt: skip
 
 
 class BvhReader(RowTextReader):
@@ -391,10 +443,12 @@ class BvhReader(RowTextReader):
         super().__init__(path, source, batch_rows)
         self.units = units
         self.leading_tpose = False
+        self._added: frozenset[int] = frozenset()
 
     def _open(self) -> None:
         self.hierarchy, self.n_frames, self.frame_time_s = parse_header(self)
         self.scale, note = resolve_units(self.units, self.hierarchy.rest_positions(), self.path)
+        self._units_note = len(self.report.notes)  # replaced if a standing frame decides
         self.report.notes.append(note)
         self.meta = describe_file(
             self, self.hierarchy.model(), COORDINATES, FORMAT, 1.0 / self.frame_time_s
@@ -417,11 +471,23 @@ class BvhReader(RowTextReader):
                              "announces (truncated?)", self.line_no + 1)  # fmt: skip
 
     def _batch(self, values: np.ndarray, first_frame: int) -> pa.RecordBatch:
-        positions, rotations = self.hierarchy.forward_kinematics(values)
+        if first_frame == 0:  # the first chunk settles the position channels' convention
+            self._added = self.hierarchy.added_columns(values)
+        positions, rotations = self.hierarchy.forward_kinematics(values, self._added)
+        if (first_frame == 0 and self.units is None
+                and "outside" in self.report.notes[self._units_note]):  # fmt: skip
+            self.scale, note = resolve_units(None, self.hierarchy.rest_positions(), self.path,
+                                             positions)  # fmt: skip
+            self.report.notes[self._units_note] = note
         positions *= self.scale
-        if first_frame == 0 and leading_tpose(positions):
+        rest_pose = first_frame == 0 and self.hierarchy.zero_rotations(values[0])
+        if first_frame == 0 and leading_tpose(positions, rest_pose=rest_pose):
             self.leading_tpose = True
-            self.report.notes.append("frame 0 is a reference T-pose, not motion (kept)")
+            kind = "T-pose" if leading_tpose(positions) else "rest pose"
+            self.report.notes.append(f"frame 0 is a reference {kind}, not motion (kept)")
+        if first_frame == 0 and self._added:
+            self.report.notes.append("position channels added to the OFFSET (displacements "
+                                     "from it, not replacements)")  # fmt: skip
         frames = np.arange(first_frame, first_frame + len(values), dtype=np.int64)
         self.report.rows += len(values)
         return build_batch(

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from converters.arrow_file import ArrowReader, write_arrow
-from converters.bvh import STATURE_RANGE_M, UNITS, BvhReader
+from converters.bvh import EXTENT_SHORT, STATURE_RANGE_M, UNITS, BvhReader
 from converters.errors import ConversionError
 from converters.registry import detect, open_reader
 from converters.schema import orientations_array, positions_array, tracking_array
@@ -60,7 +60,7 @@ def test_shared_files(shared_data: Path, name: str, units: str, frames: int, tpo
     assert any("T-pose" in note for note in reader.report.notes) is tpose
     # Rest-pose height in range, the unit factor being the README's.
     rest = reader.hierarchy.rest_positions() * reader.scale
-    assert STATURE_RANGE_M[0] <= np.ptp(rest[:, 1]) <= STATURE_RANGE_M[1]
+    assert EXTENT_SHORT * STATURE_RANGE_M[0] <= np.ptp(rest[:, 1]) <= STATURE_RANGE_M[1]
     assert reader.scale == UNITS[units]
     # Bone lengths constant across frames and equal to the OFFSET norm times the unit factor.
     skeleton = reader.meta.skeleton
@@ -200,7 +200,7 @@ def test_units_option_and_inference(tmp_path: Path) -> None:
         assert reader.scale == UNITS[unit] and "outside" not in reader.report.notes[0]
     text = chain_bvh("ZXY", [[0] * 6])  # 10 units: no unit makes an adult
     reader = read(write(tmp_path, text))[0]
-    assert "outside the 1.3-1.9 m of an adult" in reader.report.notes[0]
+    assert "outside the 1.4-2.1 m of an adult" in reader.report.notes[0]
     assert read(write(tmp_path, text), units="0.5")[1][0, 1, 1] == 5.0
     with pytest.raises(ConversionError, match="unknown units 'furlong'"):
         read(write(tmp_path, text), units="furlong")

@@ -30,6 +30,14 @@ from converters.bvh import BvhReader, axis_rotation, forward_kinematics
 from converters.schema import positions_array
 from converters.skeletons import KINECT_V2
 from kinlog.errors import KinlogError
+from kinlog.simulate.rigs import (
+    GENERIC,
+    REQUIRED,
+    StructureError,
+    families_for,
+    map_by_structure,
+    side_and_part,
+)
 
 JOINTS = KINECT_V2.joints
 _IDX = {name: i for i, name in enumerate(JOINTS)}
@@ -99,10 +107,11 @@ def rotate_y(points: np.ndarray, radians: float) -> np.ndarray:
 
 
 def place(positions: np.ndarray) -> np.ndarray:
-    """The motion on the floor (lowest joint over all frames at y = 0), centred (mean
-    SpineBase over the frames at x = z = 0) and turned to face +z at the first frame."""
+    """The motion on the floor (the lowest foot joint, ankle or foot, over all frames at
+    y = 0, whatever height the file's root or floor had), centred (mean SpineBase over the
+    frames at x = z = 0) and turned to face +z at the first frame."""
     centre = positions[:, SPINE_BASE].mean(axis=0)
-    shift = np.array([centre[0], positions[..., 1].min(), centre[2]])
+    shift = np.array([centre[0], positions[:, FEET, 1].min(), centre[2]])
     forward = torso_forward(positions[0])
     return rotate_y(positions - shift, -np.arctan2(forward[0], forward[2]))
 
@@ -110,50 +119,10 @@ def place(positions: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # BVH joint names -> Kinect v2
 
-# Per Kinect v2 joint (side-less for the paired ones), candidates in priority order. A
-# candidate is a tuple of patterns whose matches are averaged; a pattern fullmatches a BVH
-# joint name with side and namespace stripped, lower-case, without separators, and takes
-# the deepest joint it matches (a thumb's tip rather than its base). The CMU/cgspeed
-# spelling comes first (its LeftArm is the shoulder joint, LeftShoulder the clavicle).
-_CANDIDATES: dict[str, tuple[tuple[str, ...], ...]] = {
-    "SpineBase": (("hips",), ("pelvis",), ("hip",), ("root",)),
-    "Head": (("head", "head(top)?end"), ("head",)),
-    "Shoulder": (("arm",), ("upperarm",), ("shoulder",)),
-    "Elbow": (("forearm",), ("lowerarm",), ("elbow",)),
-    "Wrist": (("wrist",), ("hand",)),
-    "Hand": (("handindex1",), ("handmiddle1",), ("handend",), ("hand",)),
-    "HandTip": ((r"(hand)?(index|middle)\d*(end)?",), (r"(hand|finger)tip\w*",)),
-    "Thumb": ((r"(hand)?thumb\d*(end)?",),),
-    "Hip": (("upleg",), ("upperleg",), ("thigh",), ("hip",)),
-    "Knee": (("leg",), ("lowerleg",), ("shin",), ("calf",), ("knee",)),
-    "Ankle": (("foot",), ("ankle",)),
-    "Foot": (("toebase",), ("toe",), ("toes",), ("ball",)),
-    "Neck": (("neck1", "head"), ("neck", "head")),
-    "SpineShoulder": (("spineshoulder",), ("neckbase",)),
-    "SpineMid": (("spine", "spine1"), ("spine",), ("spine1",), ("abdomen",), ("chest",)),
-}
-# Without these the motion is not a body; everything else can be derived.
-_REQUIRED = ("SpineBase", "Head", "Shoulder", "Elbow", "Wrist", "Hip", "Knee", "Ankle")
-
-_SIDE_PATTERNS = (
-    re.compile(r"^(?P<side>left|right)[_ .-]?(?P<part>.+)$", re.IGNORECASE),  # LeftUpLeg
-    re.compile(r"^(?P<side>[LR])(?P<part>[A-Z].*)$"),  # LHipJoint
-    re.compile(r"^(?P<side>[LRlr])[_ .-](?P<part>.+)$"),  # L_Knee, l_hip
-    re.compile(r"^(?P<part>.+?)[_ .-]?(?P<side>left|right)$", re.IGNORECASE),  # KneeLeft
-    re.compile(r"^(?P<part>.+?)[_ .-](?P<side>[LRlr])$"),  # knee_l, Hand.R
-)
-
-
-def _side_and_part(name: str) -> tuple[str | None, str]:
-    """``("Left" | "Right" | None, normalised part)`` of a BVH joint name."""
-    bare = name.rsplit(":", 1)[-1]
-    side, part = None, bare
-    for pattern in _SIDE_PATTERNS:
-        if match := pattern.match(bare):
-            side = "Left" if match["side"][0] in "Ll" else "Right"
-            part = match["part"]
-            break
-    return side, re.sub(r"[^a-z0-9]", "", part.lower())
+# The name rules live in kinlog.simulate.rigs (per rig family); these names stay for callers.
+_CANDIDATES = GENERIC
+_REQUIRED = REQUIRED
+_side_and_part = side_and_part
 
 
 def _kinect_names(base: str) -> list[tuple[str, str | None]]:
@@ -163,18 +132,9 @@ def _kinect_names(base: str) -> list[tuple[str, str | None]]:
     return [(f"{base}{side}", side) for side in SIDES]
 
 
-def map_joints(
-    names: Sequence[str],
-    depths: Sequence[int],
-    overrides: Mapping[str, Sequence[str]] | None = None,
-) -> dict[str, tuple[int, ...]]:
-    """For each Kinect v2 joint, the BVH joints (indices into ``names``) averaged into it;
-    an empty tuple means "derive it" (see :func:`kinect_positions`).
-
-    ``overrides`` (Kinect joint -> BVH joint names) win over the name rules. No two Kinect
-    joints get the same sources from the rules, so a hand never sits on the wrist: a
-    candidate that would repeat one is passed over.
-    """
+def _fixed(names: Sequence[str],
+           overrides: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[int, ...]]:
+    """``overrides`` (Kinect joint -> BVH joint names) as indices into ``names``, checked."""
     index = {n: i for i, n in enumerate(names)}
     mapping: dict[str, tuple[int, ...]] = {}
     for joint, sources in (overrides or {}).items():
@@ -185,15 +145,62 @@ def map_joints(
             raise KinlogError(f"joint mapping: {joint} names no BVH joint {unknown[0]!r} "
                               f"(BVH joints: {', '.join(names)})")  # fmt: skip
         mapping[joint] = tuple(index[s] for s in sources)
-    parsed = [_side_and_part(n) for n in names]
-    for base, candidates in _CANDIDATES.items():
+    return mapping
+
+
+def missing_joints(mapping: Mapping[str, tuple[int, ...]]) -> list[str]:
+    """The required Kinect v2 joints (hips, knees, ankles, shoulders, elbows, wrists, head,
+    SpineBase) a mapping leaves empty."""
+    return [j for j in JOINTS if not mapping.get(j) and _base(j) in REQUIRED]
+
+
+def name_mapping(
+    names: Sequence[str],
+    depths: Sequence[int],
+    overrides: Mapping[str, Sequence[str]] | None = None,
+) -> tuple[dict[str, tuple[int, ...]], str | None]:
+    """The Kinect v2 mapping of ``names`` by the first rig family (:mod:`kinlog.simulate.rigs`)
+    that finds every required joint, and that family's name; when none does, the attempt
+    missing the fewest joints and None."""
+    fixed = _fixed(names, overrides)
+    parsed = [side_and_part(n) for n in names]
+    tries = []
+    for family in families_for(names):
+        mapping = _by_candidates(family.candidates, parsed, depths, fixed)
+        if not missing_joints(mapping):
+            return mapping, family.name
+        tries.append(mapping)
+    return min(tries, key=lambda m: len(missing_joints(m))), None
+
+
+def map_joints(
+    names: Sequence[str],
+    depths: Sequence[int],
+    overrides: Mapping[str, Sequence[str]] | None = None,
+) -> dict[str, tuple[int, ...]]:
+    """For each Kinect v2 joint, the BVH joints (indices into ``names``) averaged into it;
+    an empty tuple means "derive it" (see :func:`kinect_positions`).
+
+    ``overrides`` (Kinect joint -> BVH joint names) win over the name rules of the rig
+    families (:func:`name_mapping`). No two Kinect joints get the same sources from the
+    rules, so a hand never sits on the wrist: a candidate that would repeat one is passed over.
+    """
+    return name_mapping(names, depths, overrides)[0]
+
+
+def _by_candidates(candidates: Mapping[str, tuple[tuple[str, ...], ...]],
+                   parsed: list[tuple[str | None, str]], depths: Sequence[int],
+                   fixed: Mapping[str, tuple[int, ...]]) -> dict[str, tuple[int, ...]]:  # fmt: skip
+    """One family's candidates applied in order, ``fixed`` joints kept."""
+    mapping = dict(fixed)
+    for base, options in candidates.items():
         for joint, side in _kinect_names(base):
             if joint not in mapping:
                 taken = set(mapping.values())
                 mapping[joint] = next((c for c in (_match(p, side, parsed, depths)
-                                                   for p in candidates)
+                                                   for p in options)
                                        if c and c not in taken), ())  # fmt: skip
-    return {j: mapping[j] for j in JOINTS}
+    return {j: mapping.get(j, ()) for j in JOINTS}
 
 
 def _match(patterns: tuple[str, ...], side: str | None, parsed: list[tuple[str | None, str]],
@@ -274,35 +281,66 @@ def load_mapping(path: Path) -> dict[str, tuple[str, ...]]:
 def bvh_motion(path: Path, units: str | None = None,
                overrides: Mapping[str, Sequence[str]] | None = None,
                duration_s: float | None = None) -> Motion:  # fmt: skip
-    """The Kinect v2 motion of a BVH file (see the module docstring); ``duration_s`` trims."""
+    """The Kinect v2 motion of a BVH file (see the module docstring); ``duration_s`` trims.
+
+    Joints are mapped by name (the first rig family that finds them all), else by the
+    skeleton's structure (:func:`kinlog.simulate.rigs.map_by_structure`, reported in the
+    notes); ``overrides`` win over both. A leading reference pose is dropped."""
     with BvhReader(path, units=units) as reader:
         skeleton = reader.meta.skeleton
         depths = np.zeros(skeleton.n_joints, dtype=int)
         for parent, child in skeleton.bones:
             depths[child] = depths[parent] + 1
+        names = skeleton.joints
+        batches = reader.batches()
+        first = next(batches, None)  # read before mapping: units and frames for the structure
+        head = [] if first is None else [positions_array(first).astype(np.float64)]
         try:
-            mapping = map_joints(skeleton.joints, depths.tolist(), overrides)
+            mapping, family = name_mapping(names, depths.tolist(), overrides)
+            if missing_joints(mapping):
+                mapping, how = _structure_mapping(reader, names, _fixed(names, overrides),
+                                                  head[0] if head else None)  # fmt: skip
+            else:
+                how = f"mapped by name ({family} rig)"
         except KinlogError as err:
             raise KinlogError(f"{path}: {err}") from err
-        missing = [j for j in JOINTS if not mapping[j] and _base(j) in _REQUIRED]
-        if missing:
-            raise KinlogError(f"{path}: cannot map Kinect v2 joint(s) {', '.join(missing)} "
-                              "from the BVH joint names; name them in a --mapping TOML "
-                              "(KinectJoint = \"BvhJoint\")")  # fmt: skip
-        chunks = [kinect_positions(positions_array(b).astype(np.float64), mapping)
-                  for b in reader.batches()]  # fmt: skip
+        chunks = [kinect_positions(p, mapping) for p in head]
+        chunks += [kinect_positions(positions_array(b).astype(np.float64), mapping)
+                   for b in batches]  # fmt: skip
         rate, notes = float(reader.meta.rate_hz or DEFAULT_RATE_HZ), list(reader.report.notes)
         skip = int(reader.leading_tpose)
-    positions = np.concatenate(chunks)[skip:]
+    notes.append(how)
+    positions = np.concatenate(chunks)[skip:] if chunks else np.zeros((0, len(JOINTS), 3))
     if skip:
-        notes.append("skipped frame 0, a reference T-pose")
+        notes.append("skipped frame 0, a reference pose")
     if duration_s is not None:
         positions = positions[: int(duration_s * rate) + 1]
     if len(positions) < 2:
         raise KinlogError(f"{path}: fewer than two frames of motion")
-    names = skeleton.joints
     sources = {j: "+".join(names[i] for i in s) if s else "derived" for j, s in mapping.items()}
     return Motion(path.stem, rate, place(positions), sources, tuple(notes))
+
+
+def _structure_mapping(
+    reader: BvhReader, names: Sequence[str], fixed: Mapping[str, tuple[int, ...]],
+    frames: np.ndarray | None,
+) -> tuple[dict[str, tuple[int, ...]], str]:
+    """The mapping of a skeleton no rig family names, by its structure, ``fixed`` joints
+    (the user's mapping) kept; and the note saying what was mapped to what."""
+    joints = reader.hierarchy.joints
+    rest = reader.hierarchy.rest_positions() * reader.scale
+    try:
+        found = map_by_structure(reader.hierarchy.parents, rest,
+                                 [j.end_site for j in joints], frames)  # fmt: skip
+    except StructureError as err:
+        missing = missing_joints(_by_candidates(GENERIC, [side_and_part(n) for n in names],
+                                                [0] * len(names), fixed))  # fmt: skip
+        raise KinlogError(f"cannot map Kinect v2 joint(s) {', '.join(missing)} from the BVH "
+                          f"joint names, nor by structure ({err}); name them in a --mapping "
+                          "TOML (KinectJoint = \"BvhJoint\")") from err  # fmt: skip
+    mapping = {j: fixed.get(j, found.mapping.get(j, ())) for j in JOINTS}
+    listed = ", ".join(f"{j}={'+'.join(names[i] for i in s)}" for j, s in mapping.items() if s)
+    return mapping, f"mapped by structure: {listed} (left/right from {found.forward_from})"
 
 
 def _base(joint: str) -> str:
