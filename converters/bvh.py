@@ -1,7 +1,8 @@
 """BVH motion capture files: a joint hierarchy, then one line of channel values per frame.
 
 Layout: ``HIERARCHY``, then ``ROOT name { OFFSET x y z  CHANNELS n ...  JOINT name {...}
-End Site { OFFSET x y z } }`` nested to any depth, then ``MOTION``, ``Frames: N``,
+End Site { OFFSET x y z } }`` nested to any depth (a name runs to the end of its line, spaces
+and all, as 3ds Max Biped writes ``Bip01 L Thigh``), then ``MOTION``, ``Frames: N``,
 ``Frame Time: s`` and N lines of numbers, the channels of every joint in hierarchy order.
 Any joint may have any channels (6-channel joints beyond the root are common in game rigs),
 in any order: the rotation channels compose in the order listed (``Zrotation Xrotation
@@ -239,11 +240,22 @@ class _Words:
 
     def __init__(self, reader: TextReader) -> None:
         self.reader = reader
+        self._line: list[str] = []  # the current line's words not yet taken, reversed
         self._words = self._generate()
 
     def _generate(self) -> Iterator[str]:
         while (line := self.reader.readline()) is not None:
-            yield from line.replace("{", " { ").replace("}", " } ").split()
+            self._line = line.replace("{", " { ").replace("}", " } ").split()[::-1]
+            while self._line:
+                yield self._line.pop()
+
+    def name(self, what: str) -> str:
+        """A joint name: the next word and the rest of its line up to a brace, so names
+        with spaces (3ds Max Biped's ``Bip01 L Thigh``) stay whole."""
+        words = [self.next(what)]
+        while self._line and self._line[-1] not in ("{", "}"):
+            words.append(self._line.pop())
+        return " ".join(words)
 
     def next(self, what: str) -> str:
         """The next word; the end of the file here is a truncation naming ``what``."""
@@ -309,7 +321,7 @@ def _parse_joint(words: _Words, joints: list[BvhJoint], parent: int, name: str,
         elif key == "CHANNELS" and not end_site:
             joints[index] = replace(joints[index], channels=_parse_channels(words))
         elif key == "JOINT" and not end_site:
-            _parse_joint(words, joints, index, words.next("a joint name"))
+            _parse_joint(words, joints, index, words.name("a joint name"))
         elif key == "END" and not end_site:
             words.expect("Site")
             _parse_joint(words, joints, index, f"{name}_end", end_site=True)
@@ -348,7 +360,7 @@ def parse_header(reader: TextReader) -> tuple[Hierarchy, int, float]:
     joints: list[BvhJoint] = []
     while (word := words.next("MOTION").upper()) == "ROOT":
         try:
-            _parse_joint(words, joints, -1, words.next("the root's name"))
+            _parse_joint(words, joints, -1, words.name("the root's name"))
         except RecursionError as err:  # hundreds of nested JOINTs: not a skeleton
             raise words.error("joints nested too deep") from err
     if word != "MOTION" or not joints:

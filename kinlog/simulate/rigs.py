@@ -117,7 +117,7 @@ FAMILIES: tuple[RigFamily, ...] = (
         "Hip": (("thighbend",), ("thigh",)), "Knee": (("shin",), ("knee",)),
         "Ankle": (("foot",),), "Foot": (("toe",), ("metatarsals",)), **_FINGERS_3,
     }),
-    RigFamily("Blender/Rigify", r"^(DEF|ORG)-|^spine\.\d{3}$|[._][LR]([._]\d{3})?$", {
+    RigFamily("Blender/Rigify", r"^(DEF|ORG|MCH)-|^spine\.\d{3}$|\.[LR](\.\d{3})?$", {
         "SpineBase": (("hips",), ("spine",), ("pelvis",)),
         "SpineMid": (("spine002",), ("spine001",), ("chest",), ("spine",)),
         "Neck": (("spine004",), ("neck",)),
@@ -174,6 +174,7 @@ def families_for(names: Sequence[str]) -> list[RigFamily]:
 HIP_OUT = 0.03  # a hip is the first leg joint this far from the pelvis, horizontally
 SHOULDER_OUT = 0.07  # a shoulder the first arm joint this far from the spine, horizontally
 WRIST_ALONG = 0.33  # the wrist this far along the arm from the shoulder (upper + forearm)
+WRIST_WINDOW = (0.22, 0.45)  # ... give or take: where a branching joint (the hand) is sought
 ELBOW_SHARE = 0.56  # the elbow this share of the way from shoulder to wrist
 SPINE_MID_SHARE = 0.55  # SpineMid this share of the height from pelvis to the arms
 
@@ -259,7 +260,7 @@ def map_by_structure(parents: Sequence[int], rest: np.ndarray, ends: Sequence[bo
     legs = [_leg(paths[f][paths[f].index(pelvis) + 1:], rest, height, pelvis)
             for f in (foot_a, foot_b)]  # fmt: skip
     junctions = [_lca(paths, h, head_leaf) for h in (hand_a, hand_b)]
-    arms = [_arm(paths[h][paths[h].index(k) + 1:], rest, height, k)
+    arms = [_arm(paths[h][paths[h].index(k) + 1:], rest, height, k, children)
             for h, k in zip((hand_a, hand_b), junctions, strict=True)]  # fmt: skip
     forward, forward_from = _forward(legs, rest, frames, height)
     left = np.cross([0.0, 1.0, 0.0], forward)
@@ -305,16 +306,20 @@ def _leg(chain: list[int], rest: np.ndarray, height: float, pelvis: int) -> dict
     return {"Hip": hip, "Knee": knee, "Ankle": ankle, "Foot": foot}
 
 
-def _arm(chain: list[int], rest: np.ndarray, height: float, junction: int) -> dict[str, int | None]:
+def _arm(chain: list[int], rest: np.ndarray, height: float, junction: int,
+         children: list[list[int]]) -> dict[str, int | None]:  # fmt: skip
     """Shoulder, elbow and wrist along an arm's chain (from the joint after the spine
-    ``junction`` to the hand's end)."""
+    ``junction`` to the hand's end). The wrist is the last joint about a third of the
+    stature beyond the shoulder that branches (into fingers), else the nearest to it."""
     out = [j for j in chain
            if np.linalg.norm(_flat(rest[j] - rest[junction])) >= SHOULDER_OUT * height]
     shoulder = out[0] if out else chain[0]
     beyond = chain[chain.index(shoulder):]
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rest[beyond], axis=0),
                                                           axis=1))])  # fmt: skip
-    wrist_at = int(np.argmin(np.abs(arc - WRIST_ALONG * height)))
+    window = [i for i, a in enumerate(arc) if WRIST_WINDOW[0] <= a / height <= WRIST_WINDOW[1]]
+    branching = [i for i in window if len(children[beyond[i]]) >= 2]
+    wrist_at = branching[-1] if branching else int(np.argmin(np.abs(arc - WRIST_ALONG * height)))
     elbow_at = (int(np.argmin(np.abs(arc[1:wrist_at] - ELBOW_SHARE * arc[wrist_at]))) + 1
                 if wrist_at > 1 else None)  # fmt: skip
     return {"Shoulder": shoulder, "Elbow": beyond[elbow_at] if elbow_at else None,
