@@ -237,6 +237,61 @@ def test_leading_tpose_is_flagged_not_dropped(tmp_path: Path) -> None:
     assert not read(write(tmp_path, tpose_bvh(down)), units="inch")[0].leading_tpose
 
 
+def test_a_zero_rotation_first_frame_is_a_reference_pose_whatever_its_shape(
+    tmp_path: Path,
+) -> None:
+    # The rest pose has the arms down (no T-pose); frame 0 turns nothing, then a jump.
+    arms_down = tpose_bvh([[0, 36, 0, 0, 0, 0], *[[0.01 * k, 36, 0, 40 + k, 45, -45]
+                                                  for k in range(20)]])  # fmt: skip
+    text = arms_down.replace("OFFSET 10 0 0", "OFFSET 0 -10 0").replace(
+        "OFFSET -10 0 0", "OFFSET 0 -10 0")
+    reader = read(write(tmp_path, text), units="inch")[0]
+    assert reader.leading_tpose
+    assert "frame 0 is a reference rest pose, not motion (kept)" in reader.report.notes
+    # The same first frame with any joint turned is motion (a glitch, not a reference).
+    glitch = text.replace("\n0 36 0 0 0 0\n", "\n0 36 0 0 1 0\n")
+    assert not read(write(tmp_path, glitch), units="inch")[0].leading_tpose
+
+
+def test_names_with_spaces(tmp_path: Path) -> None:
+    text = chain_bvh("ZXY", [[0] * 6]).replace("ROOT Hips", "ROOT Bip01 Pelvis").replace(
+        "  JOINT Chest\n  {", "  JOINT Bip01 L Thigh{")
+    reader = read(write(tmp_path, text), units="m")[0]
+    assert reader.meta.skeleton.joints == ("Bip01 Pelvis", "Bip01 L Thigh", "Bip01 L Thigh_end")
+
+
+def test_root_position_as_displacement_from_the_offset(tmp_path: Path) -> None:
+    # iClone: the root OFFSET holds the hip height (95), the channels move about zero.
+    frames = [[1, 0.5 * k, 2, 0, 0, 0] for k in range(4)]
+    text = chain_bvh("ZXY", frames).replace("  OFFSET 0 0 0", "  OFFSET 3 95 0").replace(
+        "OFFSET 0 10 0", "OFFSET 0 70 0")
+    reader, positions, _ = read(write(tmp_path, text), units="cm")
+    np.testing.assert_allclose(positions[:, 0], [[0.04, 0.95 + 0.005 * k, 0.02]
+                                                 for k in range(4)], atol=1e-6)  # fmt: skip
+    assert any("added to the OFFSET" in n for n in reader.report.notes)
+    # OFFSET and channels both holding the height (PyMO, Mixamo): the channels replace it.
+    rows = "".join(f"1 {95 + k} 2 0 0 0\n" for k in range(4))
+    replaced = text.split("MOTION")[0] + f"MOTION\nFrames: 4\nFrame Time: 0.0333333\n{rows}"
+    reader, positions, _ = read(write(tmp_path, replaced), units="cm")
+    np.testing.assert_allclose(positions[:, 0, 1], [0.95 + 0.01 * k for k in range(4)], atol=1e-6)
+    assert not any("added" in n for n in reader.report.notes)
+
+
+def test_units_from_a_standing_frame_when_the_rest_pose_does_not_stand(tmp_path: Path) -> None:
+    # Rest pose: the chest 40 up and 160 forward (no unit makes 40 an adult); frame 0 turns
+    # it upright (X -75.96 degrees): 164.9 high, centimetres.
+    text = chain_bvh("ZXY", [[0, 0, 0, 0, -75.963757, 0]]).replace("OFFSET 0 10 0",
+                                                                   "OFFSET 0 40 160")
+    reader = read(write(tmp_path, text))[0]
+    assert reader.scale == UNITS["cm"]
+    assert reader.report.notes[0] == ("units inferred as cm (0.01 m): most upright frame "
+                                      "height 1.65 m")  # fmt: skip
+    # A tall rig (2.05 m) in centimetres is no warning either.
+    tall = chain_bvh("ZXY", [[0] * 6]).replace("OFFSET 0 10 0", "OFFSET 0 205 0")
+    reader = read(write(tmp_path, tall))[0]
+    assert reader.scale == UNITS["cm"] and "outside" not in reader.report.notes[0]
+
+
 def test_batches_are_chunks_of_the_same_stream(tmp_path: Path) -> None:
     frames = [[k, 0, 0, k, 2 * k, 3 * k] for k in range(50)]
     path = write(tmp_path, chain_bvh("YZX", frames))

@@ -4,12 +4,16 @@ A :class:`Motion` holds the 25 Kinect v2 joints in metres in a y-up world, the f
 y = 0, the subject centred at the origin and facing +z at the start (:func:`place`), so the
 centre Kinect of a rig stands on +z looking back at them.
 
-BVH files are mapped onto the Kinect v2 joints by name (:func:`map_joints`): per Kinect
-joint an ordered list of candidates, CMU/cgspeed spellings first, then Mixamo and generic
-ones, matched against the BVH names with side and namespace stripped; a TOML file can name
-any joint's source instead. Joints the BVH lacks (hand tips and thumbs in most files, the
-neck or the spine's middle in some) are derived from their neighbours in Kinect v2
-proportions. A leading reference T-pose frame (the converter flags it) is skipped.
+BVH files are mapped onto the Kinect v2 joints by name (:func:`map_joints`): per rig family
+(:mod:`kinlog.simulate.rigs`: iClone CC, Mixamo, 3ds Max Biped, DAZ/Poser, Blender/Rigify,
+CMU/cgspeed, MotionBuilder/HumanIK, generic) per Kinect joint an ordered list of candidates,
+matched against the BVH names with side, namespace and rig prefix stripped; the first family
+that finds every required joint wins. A skeleton no family names is mapped by its structure
+(topology and rest pose, reported in the notes); a TOML file can name any joint's source
+instead, over either. Joints the BVH lacks (hand tips and thumbs in most files, the neck or
+the spine's middle in some) are derived from their neighbours in Kinect v2 proportions. A
+leading reference frame (the converter flags it: a T-pose, or the rest pose) is dropped, and
+the lowest foot over the clip is put on the floor whatever height the file's floor had.
 
 The built-in motions (:data:`BUILTIN_MOTIONS`) are driven joint angles on a Kinect v2
 skeleton of constant bone lengths, so the simulator needs no file. Their tempo wanders
