@@ -22,7 +22,7 @@ from converters.skeletons import KINECT_V2
 from kinlog.cli.app import app
 from kinlog.errors import KinlogError
 from kinlog.simulate.motion import FEET, load_motion
-from kinlog.simulate.rigs import side_and_part
+from kinlog.simulate.rigs import map_by_structure, side_and_part
 
 IDX = {name: i for i, name in enumerate(KINECT_V2.joints)}
 SIDES = {"L": 1.0, "R": -1.0}
@@ -561,3 +561,23 @@ def test_cli_simulates_the_shared_files(tmp_path: Path, shared_data: Path, name:
     assert result.exit_code == 0, result.output
     truth = (out / "truth" / "simulation.toml").read_text()
     assert "mapped by name" in truth and "outside" not in truth
+
+
+LIMBS = {f"{joint}{side}": f"{side}{bvh}" for side in ("Left", "Right") for joint, bvh in
+         (("Hip", "UpLeg"), ("Knee", "Leg"), ("Ankle", "Foot"), ("Foot", "ToeBase"),
+          ("Shoulder", "Arm"), ("Elbow", "ForeArm"), ("Wrist", "Hand"))}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["npybvh_cmu_example.bvh", "pymo_AV_8Walk_Meredith_HVHA_Rep1.bvh"])
+def test_structure_of_the_shared_files_finds_their_limbs(shared_data: Path, name: str) -> None:
+    """Names aside, the structure alone finds the real files' limbs, sides and head."""
+    with BvhReader(shared_data / "bvh" / name) as reader:
+        frames = positions_array(next(reader.batches())).astype(float)
+        h = reader.hierarchy
+        found = map_by_structure(h.parents, h.rest_positions() * reader.scale,
+                                 [j.end_site for j in h.joints], frames)  # fmt: skip
+    names = [j.name for j in h.joints]
+    got = {k: "+".join(names[i] for i in v) for k, v in found.mapping.items()}
+    assert {k: got[k] for k in LIMBS} == LIMBS
+    assert got["SpineBase"] == "Hips" and got["Head"] == "Head+Head_end"
+    assert found.forward[2] > 0.99  # both files face +z in their rest pose
