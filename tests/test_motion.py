@@ -21,6 +21,7 @@ from kinlog.simulate.motion import (
     load_mapping,
     load_motion,
     map_joints,
+    name_mapping,
     place,
     rotate_y,
     torso_forward,
@@ -141,6 +142,23 @@ def test_place_puts_it_on_the_floor_centred_facing_plus_z() -> None:
     np.testing.assert_allclose(placed[:, IDX["SpineBase"], [0, 2]].mean(0), 0, atol=1e-12)
     np.testing.assert_allclose(torso_forward(placed[0]), [0, 0, 1], atol=1e-12)
     np.testing.assert_allclose(placed, standing, atol=1e-9)
+
+
+def test_place_floors_the_lowest_foot_not_a_hand_below_it() -> None:
+    standing = builtin_motion("cross_arms", 1.0).positions.copy()
+    standing[5:10, IDX["HandTipLeft"], 1] = -0.2  # reaching below the feet's level
+    placed = place(standing + np.array([0.0, 1.04, 0.0]))  # and the floor a metre lower
+    assert placed[:, FEET, 1].min() == pytest.approx(0, abs=1e-12)
+    assert placed[:, IDX["HandTipLeft"], 1].min() == pytest.approx(-0.2, abs=1e-9)
+
+
+def test_name_mapping_says_which_rig_family() -> None:
+    names, depths = [n for n, _ in CMU], [d for _, d in CMU]
+    assert name_mapping(names, depths)[1] == "CMU/cgspeed"
+    mixamo = [f"mixamorig:{n}" for n, _ in CMU if n not in ("LHipJoint", "RHipJoint", "LowerBack")]
+    assert name_mapping(mixamo, list(range(len(mixamo))))[1] == "Mixamo"
+    mapping, family = name_mapping(["Hips", "LeftUpLeg"], [0, 1])
+    assert family is None and mapping["HipLeft"] == (1,) and mapping["Head"] == ()
 
 
 def test_sample_interpolates_and_clamps() -> None:

@@ -343,6 +343,10 @@ def _structure_mapping(
                           f"joint names, nor by structure ({err}); name them in a --mapping "
                           "TOML (KinectJoint = \"BvhJoint\")") from err  # fmt: skip
     mapping = {j: fixed.get(j, found.mapping.get(j, ())) for j in JOINTS}
+    if missing := missing_joints(mapping):
+        raise KinlogError(f"cannot map Kinect v2 joint(s) {', '.join(missing)} from the BVH "
+                          "joint names, nor by structure; name them in a --mapping TOML "
+                          "(KinectJoint = \"BvhJoint\")")  # fmt: skip
     listed = ", ".join(f"{j}={'+'.join(names[i] for i in s)}" for j, s in mapping.items() if s)
     return mapping, f"mapped by structure: {listed} (left/right from {found.forward_from})"
 

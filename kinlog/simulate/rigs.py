@@ -255,8 +255,11 @@ def map_by_structure(parents: Sequence[int], rest: np.ndarray, ends: Sequence[bo
         raise StructureError("no two arms branching off the spine")
     midline = rest[pelvis]
     hand_a = max(upper, key=lambda j: np.linalg.norm(_flat(rest[j] - midline)))
-    hand_b = max((j for j in upper if _lca(paths, j, hand_a) in spine),
-                 key=lambda j: np.linalg.norm(_flat(rest[j] - rest[hand_a])))  # fmt: skip
+    others = [j for j in upper if _lca(paths, j, hand_a) in spine]
+    hand_b = max(others, key=lambda j: np.linalg.norm(_flat(rest[j] - rest[hand_a])),
+                 default=None)  # fmt: skip
+    if hand_b is None:
+        raise StructureError("no second arm: the upper body's ends share one branch")
     legs = [_leg(paths[f][paths[f].index(pelvis) + 1:], rest, height, pelvis)
             for f in (foot_a, foot_b)]  # fmt: skip
     junctions = [_lca(paths, h, head_leaf) for h in (hand_a, hand_b)]
