@@ -244,7 +244,8 @@ def test_a_zero_rotation_first_frame_is_a_reference_pose_whatever_its_shape(
     arms_down = tpose_bvh([[0, 36, 0, 0, 0, 0], *[[0.01 * k, 36, 0, 40 + k, 45, -45]
                                                   for k in range(20)]])  # fmt: skip
     text = arms_down.replace("OFFSET 10 0 0", "OFFSET 0 -10 0").replace(
-        "OFFSET -10 0 0", "OFFSET 0 -10 0")
+        "OFFSET -10 0 0", "OFFSET 0 -10 0"
+    )
     reader = read(write(tmp_path, text), units="inch")[0]
     assert reader.leading_tpose
     assert "frame 0 is a reference rest pose, not motion (kept)" in reader.report.notes
@@ -254,8 +255,11 @@ def test_a_zero_rotation_first_frame_is_a_reference_pose_whatever_its_shape(
 
 
 def test_names_with_spaces(tmp_path: Path) -> None:
-    text = chain_bvh("ZXY", [[0] * 6]).replace("ROOT Hips", "ROOT Bip01 Pelvis").replace(
-        "  JOINT Chest\n  {", "  JOINT Bip01 L Thigh{")
+    text = (
+        chain_bvh("ZXY", [[0] * 6])
+        .replace("ROOT Hips", "ROOT Bip01 Pelvis")
+        .replace("  JOINT Chest\n  {", "  JOINT Bip01 L Thigh{")
+    )
     reader = read(write(tmp_path, text), units="m")[0]
     assert reader.meta.skeleton.joints == ("Bip01 Pelvis", "Bip01 L Thigh", "Bip01 L Thigh_end")
 
@@ -263,8 +267,11 @@ def test_names_with_spaces(tmp_path: Path) -> None:
 def test_root_position_as_displacement_from_the_offset(tmp_path: Path) -> None:
     # iClone: the root OFFSET holds the hip height (95), the channels move about zero.
     frames = [[1, 0.5 * k, 2, 0, 0, 0] for k in range(4)]
-    text = chain_bvh("ZXY", frames).replace("  OFFSET 0 0 0", "  OFFSET 3 95 0").replace(
-        "OFFSET 0 10 0", "OFFSET 0 70 0")
+    text = (
+        chain_bvh("ZXY", frames)
+        .replace("  OFFSET 0 0 0", "  OFFSET 3 95 0")
+        .replace("OFFSET 0 10 0", "OFFSET 0 70 0")
+    )
     reader, positions, _ = read(write(tmp_path, text), units="cm")
     np.testing.assert_allclose(positions[:, 0], [[0.04, 0.95 + 0.005 * k, 0.02]
                                                  for k in range(4)], atol=1e-6)  # fmt: skip
@@ -280,8 +287,9 @@ def test_root_position_as_displacement_from_the_offset(tmp_path: Path) -> None:
 def test_units_from_a_standing_frame_when_the_rest_pose_does_not_stand(tmp_path: Path) -> None:
     # Rest pose: the chest 40 up and 160 forward (no unit makes 40 an adult); frame 0 turns
     # it upright (X -75.96 degrees): 164.9 high, centimetres.
-    text = chain_bvh("ZXY", [[0, 0, 0, 0, -75.963757, 0]]).replace("OFFSET 0 10 0",
-                                                                   "OFFSET 0 40 160")
+    text = chain_bvh("ZXY", [[0, 0, 0, 0, -75.963757, 0]]).replace(
+        "OFFSET 0 10 0", "OFFSET 0 40 160"
+    )
     reader = read(write(tmp_path, text))[0]
     assert reader.scale == UNITS["cm"]
     assert reader.report.notes[0] == ("units inferred as cm (0.01 m): most upright frame "

@@ -63,7 +63,8 @@ class Rig:
     names: dict[str, Name]
     unit: str
     inserts: list[tuple[Name, str | None, tuple[str, ...], tuple[str, str, float]]] = field(
-        default_factory=list)
+        default_factory=list
+    )
     reparent: dict[str, str] = field(default_factory=dict)
     stature: float = 1.75
     apose: bool = False  # arms 45 degrees down in the rest pose (Genesis 8)
@@ -100,7 +101,7 @@ def skeleton(rig: Rig) -> list[Joint]:
     scale = rig.stature / 1.75
     roles: dict[str, tuple[str | None, np.ndarray]] = {}
     for role, (parent, xyz) in _BODY.items():
-        for side, sign in (SIDES.items() if role.endswith("_S") else [("", 1.0)]):
+        for side, sign in SIDES.items() if role.endswith("_S") else [("", 1.0)]:
             name = role.replace("_S", f"_{side}") if side else role
             par = parent.replace("_S", f"_{side}") if parent and side else parent
             roles[name] = (par, np.array(xyz) * [sign, 1, 1] * scale)
@@ -120,8 +121,9 @@ def skeleton(rig: Rig) -> list[Joint]:
     for role in roles:
         key = role[:-2] + "_S" if role[-2:] in ("_L", "_R") else role
         if key in rig.names:
-            named[role] = sided(rig.names[key], role[-1]) if key.endswith("_S") else str(
-                rig.names[key])
+            named[role] = (
+                sided(rig.names[key], role[-1]) if key.endswith("_S") else str(rig.names[key])
+            )
         elif key.endswith("_end") or key.endswith("_end_S"):
             named[role] = ""
     named = {r: n for r, n in named.items() if (r[:-2] + "_S" if r[-2:] in ("_L", "_R") else r)
@@ -129,11 +131,16 @@ def skeleton(rig: Rig) -> list[Joint]:
     extra: dict[str, tuple[str | None, tuple[str, ...], np.ndarray]] = {}
     for name, parent, adopted, (a, b, t) in rig.inserts:
         for side in ("L", "R") if isinstance(name, dict) or "{" in name else ("",):
+
             def r(role: str, side: str = side) -> str:
                 return role.replace("_S", f"_{side}")
+
             position = (1 - t) * roles[r(a)][1] + t * roles[r(b)][1]
             extra[sided(name, side) if side else name] = (
-                r(parent) if parent else None, tuple(r(x) for x in adopted), position)
+                r(parent) if parent else None,
+                tuple(r(x) for x in adopted),
+                position,
+            )
     # Parents: the nearest kept ancestor, or the insert that adopts the role.
     adopter = {role: n for n, (_, adopted, _) in extra.items() for role in adopted}
 
@@ -249,8 +256,14 @@ def bvh_text(rig: Rig) -> tuple[str, np.ndarray, list[Joint]]:
         j, pad = joints[k], "  " * depth
         if j.end_site:
             offset = (j.position - joints[j.parent].position) / unit
-            lines.extend([f"{pad}End Site", f"{pad}{{",
-                          f"{pad}  OFFSET {' '.join(f'{v:.6f}' for v in offset)}", f"{pad}}}"])
+            lines.extend(
+                [
+                    f"{pad}End Site",
+                    f"{pad}{{",
+                    f"{pad}  OFFSET {' '.join(f'{v:.6f}' for v in offset)}",
+                    f"{pad}}}",
+                ]
+            )
             return
         if j.parent < 0:
             offset = (j.position * [0, 1, 0] if rig.root_displacement or rig.root_offset_height
@@ -258,8 +271,11 @@ def bvh_text(rig: Rig) -> tuple[str, np.ndarray, list[Joint]]:
             channels = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
         else:
             offset = (j.position - joints[j.parent].position) / unit
-            channels = ("CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
-                        if rig.six_channels else "CHANNELS 3 Zrotation Xrotation Yrotation")
+            channels = (
+                "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+                if rig.six_channels
+                else "CHANNELS 3 Zrotation Xrotation Yrotation"
+            )
         lines.extend([f"{pad}{'ROOT' if j.parent < 0 else 'JOINT'} {j.name}", f"{pad}{{",
                       f"{pad}  OFFSET {' '.join(f'{v:.6f}' for v in offset)}",
                       f"{pad}  {channels}"])  # fmt: skip

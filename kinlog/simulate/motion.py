@@ -136,8 +136,9 @@ def _kinect_names(base: str) -> list[tuple[str, str | None]]:
     return [(f"{base}{side}", side) for side in SIDES]
 
 
-def _fixed(names: Sequence[str],
-           overrides: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[int, ...]]:
+def _fixed(
+    names: Sequence[str], overrides: Mapping[str, Sequence[str]] | None
+) -> dict[str, tuple[int, ...]]:
     """``overrides`` (Kinect joint -> BVH joint names) as indices into ``names``, checked."""
     index = {n: i for i, n in enumerate(names)}
     mapping: dict[str, tuple[int, ...]] = {}
@@ -326,7 +327,9 @@ def bvh_motion(path: Path, units: str | None = None,
 
 
 def _structure_mapping(
-    reader: BvhReader, names: Sequence[str], fixed: Mapping[str, tuple[int, ...]],
+    reader: BvhReader,
+    names: Sequence[str],
+    fixed: Mapping[str, tuple[int, ...]],
     frames: np.ndarray | None,
 ) -> tuple[dict[str, tuple[int, ...]], str]:
     """The mapping of a skeleton no rig family names, by its structure, ``fixed`` joints

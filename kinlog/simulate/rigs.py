@@ -87,47 +87,85 @@ _FINGERS_3 = {  # Hand and fingers as iClone and DAZ name them: Mid1..3, Index1.
 }
 
 FAMILIES: tuple[RigFamily, ...] = (
-    RigFamily("iClone Character Creator", r"^CC_Base_", {
-        "SpineBase": (("hip",), ("pelvis",)),
-        "SpineMid": (("spine01",), ("waist",)),
-        "Neck": (("necktwist02",), ("necktwist01",)),
-        "Shoulder": (("upperarm",),), "Elbow": (("forearm",),), "Wrist": (("hand",),),
-        "Hip": (("thigh",),), "Knee": (("calf",),), "Ankle": (("foot",),),
-        "Foot": (("toebase",), ("toe",)), **_FINGERS_3,
-    }),
+    RigFamily(
+        "iClone Character Creator",
+        r"^CC_Base_",
+        {
+            "SpineBase": (("hip",), ("pelvis",)),
+            "SpineMid": (("spine01",), ("waist",)),
+            "Neck": (("necktwist02",), ("necktwist01",)),
+            "Shoulder": (("upperarm",),),
+            "Elbow": (("forearm",),),
+            "Wrist": (("hand",),),
+            "Hip": (("thigh",),),
+            "Knee": (("calf",),),
+            "Ankle": (("foot",),),
+            "Foot": (("toebase",), ("toe",)),
+            **_FINGERS_3,
+        },
+    ),
     RigFamily("Mixamo", r"^mixamorig\d*[:_]"),
-    RigFamily("3ds Max Biped", r"^Bip\d+( |_|$)", {
-        "SpineBase": (("pelvis",), ("",)),
-        "SpineMid": (("spine1",), ("spine",)),
-        "Shoulder": (("upperarm",),), "Elbow": (("forearm",),), "Wrist": (("hand",),),
-        "Hand": (("finger2",), ("finger1",)),
-        "HandTip": ((r"finger2\d*(nub)?",), (r"finger1\d*(nub)?",)),
-        "Thumb": ((r"finger0\d*(nub)?",),),
-        "Hip": (("thigh",),), "Knee": (("calf",),), "Ankle": (("foot",),),
-        "Foot": (("toe0",), ("toe",)),
-    }),
-    RigFamily("DAZ/Poser", r"^[lr](Shldr|Collar|Thigh|Shin|Fore[Aa]rm)|^abdomen", {
-        "SpineBase": (("hip",), ("pelvis",)),
-        "SpineMid": (("chestlower",), ("chest",), ("abdomenupper",), ("abdomen2",),
-                     ("abdomen",)),
-        "Neck": (("necklower", "neckupper"), ("neck", "head")),
-        "Shoulder": (("shldrbend",), ("shldr",), ("shoulder",)),
-        "Elbow": (("forearmbend",), ("forearm",), ("elbow",)),
-        "Wrist": (("hand",),),
-        "Hip": (("thighbend",), ("thigh",)), "Knee": (("shin",), ("knee",)),
-        "Ankle": (("foot",),), "Foot": (("toe",), ("metatarsals",)), **_FINGERS_3,
-    }),
-    RigFamily("Blender/Rigify", r"^(DEF|ORG|MCH)-|^spine\.\d{3}$|\.[LR](\.\d{3})?$", {
-        "SpineBase": (("hips",), ("spine",), ("pelvis",)),
-        "SpineMid": (("spine002",), ("spine001",), ("chest",), ("spine",)),
-        "Neck": (("spine004",), ("neck",)),
-        "Head": (("spine006", "spine006end"), ("spine006",), ("head", "headend"), ("head",)),
-        "Shoulder": (("upperarm",),), "Elbow": (("forearm",),), "Wrist": (("hand",),),
-        "Hand": (("fmiddle01",), ("findex01",)),
-        "HandTip": ((r"f(middle|index)0[123](end)?",),),
-        "Thumb": ((r"thumb0[123](end)?",),),
-        "Hip": (("thigh",),), "Knee": (("shin",),), "Ankle": (("foot",),), "Foot": (("toe",),),
-    }),
+    RigFamily(
+        "3ds Max Biped",
+        r"^Bip\d+( |_|$)",
+        {
+            "SpineBase": (("pelvis",), ("",)),
+            "SpineMid": (("spine1",), ("spine",)),
+            "Shoulder": (("upperarm",),),
+            "Elbow": (("forearm",),),
+            "Wrist": (("hand",),),
+            "Hand": (("finger2",), ("finger1",)),
+            "HandTip": ((r"finger2\d*(nub)?",), (r"finger1\d*(nub)?",)),
+            "Thumb": ((r"finger0\d*(nub)?",),),
+            "Hip": (("thigh",),),
+            "Knee": (("calf",),),
+            "Ankle": (("foot",),),
+            "Foot": (("toe0",), ("toe",)),
+        },
+    ),
+    RigFamily(
+        "DAZ/Poser",
+        r"^[lr](Shldr|Collar|Thigh|Shin|Fore[Aa]rm)|^abdomen",
+        {
+            "SpineBase": (("hip",), ("pelvis",)),
+            "SpineMid": (
+                ("chestlower",),
+                ("chest",),
+                ("abdomenupper",),
+                ("abdomen2",),
+                ("abdomen",),
+            ),
+            "Neck": (("necklower", "neckupper"), ("neck", "head")),
+            "Shoulder": (("shldrbend",), ("shldr",), ("shoulder",)),
+            "Elbow": (("forearmbend",), ("forearm",), ("elbow",)),
+            "Wrist": (("hand",),),
+            "Hip": (("thighbend",), ("thigh",)),
+            "Knee": (("shin",), ("knee",)),
+            "Ankle": (("foot",),),
+            "Foot": (("toe",), ("metatarsals",)),
+            **_FINGERS_3,
+        },
+    ),
+    RigFamily(
+        "Blender/Rigify",
+        r"^(DEF|ORG|MCH)-|^spine\.\d{3}$|\.[LR](\.\d{3})?$",
+        {
+            "SpineBase": (("hips",), ("spine",), ("pelvis",)),
+            "SpineMid": (("spine002",), ("spine001",), ("chest",), ("spine",)),
+            "Neck": (("spine004",), ("neck",)),
+            "Head": (("spine006", "spine006end"), ("spine006",), ("head", "headend"), ("head",)),
+            "Shoulder": (("upperarm",),),
+            "Elbow": (("forearm",),),
+            "Wrist": (("hand",),),
+            "Hand": (("fmiddle01",), ("findex01",)),
+            "HandTip": ((r"f(middle|index)0[123](end)?",),),
+            "Thumb": ((r"thumb0[123](end)?",),),
+            "Hip": (("thigh",),),
+            "Knee": (("shin",),),
+            "Ankle": (("foot",),),
+            "Foot": (("toe",),),
+        },
+    ),
     RigFamily("CMU/cgspeed", r"^(L|R)HipJoint$|^LowerBack$|^(Left|Right)FingerBase$"),
     RigFamily("MotionBuilder/HumanIK", r"^(Left|Right)(UpLeg|ForeArm)$"),
 )
@@ -248,7 +286,7 @@ def map_by_structure(parents: Sequence[int], rest: np.ndarray, ends: Sequence[bo
         raise StructureError("no two legs: no second low end branching off above the knees")
     pelvis = _lca(paths, foot_a, foot_b)
     head_leaf = by_height[-1]
-    spine = paths[head_leaf][paths[head_leaf].index(_lca(paths, pelvis, head_leaf)):]
+    spine = paths[head_leaf][paths[head_leaf].index(_lca(paths, pelvis, head_leaf)) :]
     upper = [j for j in leaves if j != head_leaf and _lca(paths, j, head_leaf) in spine
              and _lca(paths, j, head_leaf) != spine[0]]  # fmt: skip
     if len(upper) < 2:
@@ -292,7 +330,7 @@ def _leg(chain: list[int], rest: np.ndarray, height: float, pelvis: int) -> dict
     y = rest[:, 1]
     out = [j for j in chain if np.linalg.norm(_flat(rest[j] - rest[pelvis])) >= HIP_OUT * height]
     hip = out[0] if out else chain[0]
-    below = chain[chain.index(hip) + 1:]
+    below = chain[chain.index(hip) + 1 :]
     ankle = None
     for a, b in itertools.pairwise(below):
         step = rest[b] - rest[a]
@@ -303,7 +341,7 @@ def _leg(chain: list[int], rest: np.ndarray, height: float, pelvis: int) -> dict
         ankle = min(below or [hip], key=lambda j: y[j])
     between = below[: below.index(ankle)] if ankle in below else []
     knee = _nearest(between, y[between], 0.5 * (y[hip] + y[ankle]))
-    after = below[below.index(ankle) + 1:] if ankle in below else []
+    after = below[below.index(ankle) + 1 :] if ankle in below else []
     foot = next((j for j in after if np.linalg.norm(rest[j] - rest[ankle]) > 0.02 * height),
                 None)  # fmt: skip
     return {"Hip": hip, "Knee": knee, "Ankle": ankle, "Foot": foot}
@@ -314,10 +352,11 @@ def _arm(chain: list[int], rest: np.ndarray, height: float, junction: int,
     """Shoulder, elbow and wrist along an arm's chain (from the joint after the spine
     ``junction`` to the hand's end). The wrist is the last joint about a third of the
     stature beyond the shoulder that branches (into fingers), else the nearest to it."""
-    out = [j for j in chain
-           if np.linalg.norm(_flat(rest[j] - rest[junction])) >= SHOULDER_OUT * height]
+    out = [
+        j for j in chain if np.linalg.norm(_flat(rest[j] - rest[junction])) >= SHOULDER_OUT * height
+    ]
     shoulder = out[0] if out else chain[0]
-    beyond = chain[chain.index(shoulder):]
+    beyond = chain[chain.index(shoulder) :]
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rest[beyond], axis=0),
                                                           axis=1))])  # fmt: skip
     window = [i for i, a in enumerate(arc) if WRIST_WINDOW[0] <= a / height <= WRIST_WINDOW[1]]
