@@ -9,7 +9,7 @@ in any order: the rotation channels compose in the order listed (``Zrotation Xro
 Yrotation`` is R = Rz Rx Ry, so the last listed axis acts first on the child's offset).
 A joint's position channels *replace* its OFFSET on those axes, as Blender and PyMO read
 them: files whose root OFFSET and root position both hold the standing height stay upright.
-Some exporters (iClone) write a root's position channels as a displacement *from* its
+Some exporters (iClone) write the hips' position channels as a displacement *from* their
 OFFSET instead (the OFFSET holding the hip height, the Yposition near zero): then, judged on
 the first chunk, they are added to it (:meth:`Hierarchy.added_columns`), else the feet would
 sink the OFFSET's height below the floor.
@@ -65,7 +65,7 @@ EXTENT_SHORT = 0.9
 """The top-to-bottom joint extent of a standing pose is up to 10 % short of the stature (the
 lowest joint, ankle or toe, above the floor; the head's last joint below the crown): the
 extents accepted are ``EXTENT_SHORT * STATURE_RANGE_M[0]`` to ``STATURE_RANGE_M[1]``."""
-ADDED_OFFSET_SHARE = 0.05  # an OFFSET this share of the rest height is sizeable (see above)
+ADDED_OFFSET_SHARE = 0.25  # an OFFSET this share of the rest height holds a height (above)
 
 # A leading frame is a reference T-pose when its pose (root removed) jumps to the next frame
 # by more than this many times the largest of the following steps, and its horizontal span
@@ -178,19 +178,20 @@ class Hierarchy:
 
     def added_columns(self, values: np.ndarray) -> frozenset[int]:
         """Position channels (columns of ``values (F, channels)``) that are displacements from
-        the joint's OFFSET rather than replacements of it: those of a root whose OFFSET holds
-        a height (over :data:`ADDED_OFFSET_SHARE` of the rest pose's) while its Yposition
-        values stay near zero (median under a quarter of it), as iClone writes them."""
+        the joint's OFFSET rather than replacements of it: those of a joint whose OFFSET
+        holds a height (over :data:`ADDED_OFFSET_SHARE` of the rest pose's: the hips above
+        the root or the floor) while its Yposition values stay near zero (median under a
+        tenth of it), as iClone writes them."""
         height = float(np.ptp(self.rest_positions()[:, 1]))
         added, column = set(), 0
         for joint in self.joints:
             columns = range(column, column + len(joint.channels))
             column += len(joint.channels)
-            if joint.parent >= 0 or "Yposition" not in joint.channels or not len(values):
+            if "Yposition" not in joint.channels or not len(values):
                 continue
             lift = joint.offset[1]
             y = values[:, columns[joint.channels.index("Yposition")]]
-            if abs(lift) > ADDED_OFFSET_SHARE * height and np.median(np.abs(y)) < 0.25 * abs(lift):
+            if abs(lift) > ADDED_OFFSET_SHARE * height and np.median(np.abs(y)) < 0.1 * abs(lift):
                 added.update(c for c, ch in zip(columns, joint.channels, strict=True)
                              if ch.endswith("position"))  # fmt: skip
         return frozenset(added)

@@ -62,7 +62,7 @@ class Rig:
     family: str
     names: dict[str, Name]
     unit: str
-    inserts: list[tuple[Name, str | None, tuple[str, ...], tuple[str, str, float]]] = field(
+    inserts: list[tuple[Name, str | None, tuple[str, ...], tuple[str, str, float] | None]] = field(
         default_factory=list
     )
     reparent: dict[str, str] = field(default_factory=dict)
@@ -75,6 +75,7 @@ class Rig:
     bent_rest: bool = False  # the rest pose's torso pitched forward 90 degrees
     foot: str = "toe_S"
     drop: tuple[str, ...] = ()  # roles left out, End Sites included
+    static_root: bool = False  # a still root at the floor above the hips, which move (CC)
 
 
 Name = str | dict[str, str]  # a template, or a name per side ("L", "R")
@@ -129,13 +130,17 @@ def skeleton(rig: Rig) -> list[Joint]:
     named = {r: n for r, n in named.items() if (r[:-2] + "_S" if r[-2:] in ("_L", "_R") else r)
              not in rig.drop}  # fmt: skip
     extra: dict[str, tuple[str | None, tuple[str, ...], np.ndarray]] = {}
-    for name, parent, adopted, (a, b, t) in rig.inserts:
+    for name, parent, adopted, spec in rig.inserts:
         for side in ("L", "R") if isinstance(name, dict) or "{" in name else ("",):
 
             def r(role: str, side: str = side) -> str:
                 return role.replace("_S", f"_{side}")
 
-            position = (1 - t) * roles[r(a)][1] + t * roles[r(b)][1]
+            if spec is None:  # at the origin (a floor-level root)
+                position = np.zeros(3)
+            else:
+                a, b, t = spec
+                position = (1 - t) * roles[r(a)][1] + t * roles[r(b)][1]
             extra[sided(name, side) if side else name] = (
                 r(parent) if parent else None,
                 tuple(r(x) for x in adopted),
@@ -218,13 +223,13 @@ def bvh_text(rig: Rig) -> tuple[str, np.ndarray, list[Joint]]:
     reference frame included) and the joints."""
     joints = skeleton(rig)
     unit = UNITS[rig.unit]
-    root = joints[0]
-    hip_height = root.position[1]
+    mover = next(k for k, j in enumerate(joints) if j.role == "hips") if rig.static_root else 0
+    hip_height = joints[mover].position[1]
     rows, truth = [], []
     times = [None] * rig.reference_frame + [k / RATE_HZ for k in range(FRAMES)]
     for t in times:
         values, glob, pos = [], [], []
-        for j in joints:
+        for k, j in enumerate(joints):
             if j.end_site:
                 glob.append(glob[j.parent])
                 offset = j.position - joints[j.parent].position
@@ -232,12 +237,17 @@ def bvh_text(rig: Rig) -> tuple[str, np.ndarray, list[Joint]]:
                 continue
             z, x, y = angles(j.role, t, rig) if t is not None else (0.0, 0.0, 0.0)
             local = rot(2, z) @ rot(0, x) @ rot(1, y)
-            if j.parent < 0:
+            if j.parent < 0 and k != mover:  # a still root at the origin
+                values += [0.0] * 6
+                glob.append(np.eye(3))
+                pos.append(np.zeros(3))
+                continue
+            if k == mover:
                 w = 0.0 if t is None else 2 * np.pi * t
                 bob = 0.01 * (1 - np.cos(2 * w))
                 at = (np.array([0.05 * np.sin(w), hip_height + bob, 0.4 * t])
                       if t is not None else np.array([0.0, hip_height, 0.0]))  # fmt: skip
-                channel = at - (root.position * [0, 1, 0] if rig.root_displacement else 0)
+                channel = at - (j.position * [0, 1, 0] if rig.root_displacement else 0)
                 values += [*(channel / unit), z, x, y]
                 glob.append(local)
                 pos.append(at)
@@ -265,9 +275,9 @@ def bvh_text(rig: Rig) -> tuple[str, np.ndarray, list[Joint]]:
                 ]
             )
             return
-        if j.parent < 0:
-            offset = (j.position * [0, 1, 0] if rig.root_displacement or rig.root_offset_height
-                      else np.zeros(3)) / unit  # fmt: skip
+        if k == mover or j.parent < 0:
+            lift = rig.root_displacement or rig.root_offset_height or j.parent >= 0
+            offset = (j.position * [0, 1, 0] if lift else np.zeros(3)) / unit
             channels = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
         else:
             offset = (j.position - joints[j.parent].position) / unit
@@ -384,6 +394,10 @@ RIGS = {
         "ankle_S": "Foot_{S}", "toe_S": "Toes_{S}"}, "cm", stature=1.97, bent_rest=True,
         root_offset_height=True),
 }  # fmt: skip
+
+RIGS["iclone_boneroot"] = dataclasses.replace(
+    RIGS["iclone"], static_root=True,
+    inserts=[("CC_Base_BoneRoot", None, ("hips",), None), *RIGS["iclone"].inserts])  # fmt: skip
 
 
 def write_rig(tmp_path: Path, key: str, rig: Rig) -> tuple[Path, np.ndarray, list[Joint]]:
