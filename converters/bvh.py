@@ -457,11 +457,14 @@ class BvhReader(RowTextReader):
         self.units = units
         self.leading_tpose = False
         self._added: frozenset[int] = frozenset()
+        self._units_again = False
 
     def _open(self) -> None:
         self.hierarchy, self.n_frames, self.frame_time_s = parse_header(self)
         self.scale, note = resolve_units(self.units, self.hierarchy.rest_positions(), self.path)
-        self._units_note = len(self.report.notes)  # replaced if a standing frame decides
+        # No unit made the rest pose an adult: the first chunk's most upright frame decides.
+        self._units_again = self.units is None and "outside" in note
+        self._units_note = len(self.report.notes)
         self.report.notes.append(note)
         self.meta = describe_file(
             self, self.hierarchy.model(), COORDINATES, FORMAT, 1.0 / self.frame_time_s
@@ -487,8 +490,7 @@ class BvhReader(RowTextReader):
         if first_frame == 0:  # the first chunk settles the position channels' convention
             self._added = self.hierarchy.added_columns(values)
         positions, rotations = self.hierarchy.forward_kinematics(values, self._added)
-        if (first_frame == 0 and self.units is None
-                and "outside" in self.report.notes[self._units_note]):  # fmt: skip
+        if first_frame == 0 and self._units_again:
             self.scale, note = resolve_units(None, self.hierarchy.rest_positions(), self.path,
                                              positions)  # fmt: skip
             self.report.notes[self._units_note] = note
