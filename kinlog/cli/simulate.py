@@ -64,3 +64,5 @@ def simulate_command(
           f"{100 * shares['inferred_joints']:.1f} %, swapped frames "
           f"{100 * shares['swapped_frames']:.1f} %, lost frames "
           f"{100 * shares['lost_frames']:.1f} %")  # fmt: skip
+    for note in true_motion.notes:  # how a BVH file was read: rig family, units, frames
+        say(f"  {note}")
