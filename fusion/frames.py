@@ -65,23 +65,3 @@ def check_group(group: FrameGroup, n_sensors: int, n_joints: int) -> None:
             f"frame group has (sensors, joints) = {group.valid.shape}, "
             f"the method was built for {(n_sensors, n_joints)}"
         )
-
-
-def observed_mask(group: FrameGroup, finite: np.ndarray | None = None) -> np.ndarray:
-    """(S, J) bool: which entries of ``group`` are observations (see `FrameGroup`).
-
-    ``finite``, if given, is an (S, J) bool that is true exactly where the positions are finite
-    (say, of a squared distance the caller computed from them anyway): it saves a pass."""
-    if finite is None:
-        finite = np.isfinite(group.positions).all(axis=2)
-    # tracked at all is a non-zero state (NOT_TRACKED is 0): astype is the cheapest test of it
-    return finite & group.valid & group.tracking_state.astype(bool)
-
-
-def per_state(not_tracked: float, inferred: float, tracked: float) -> np.ndarray:
-    """A 256-entry table indexed by a uint8 tracking state (``table[group.tracking_state]``),
-    states above ``TRACKED`` counted as tracked: one gather instead of a chain of ``where``."""
-    table = np.full(256, tracked)
-    table[TrackingState.NOT_TRACKED] = not_tracked
-    table[TrackingState.INFERRED] = inferred
-    return table

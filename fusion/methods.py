@@ -8,6 +8,7 @@ from types import MappingProxyType
 from typing import Protocol, runtime_checkable
 
 from fusion.baselines import Average, Centre, CentreKF, ConfidenceAverage, Gated
+from fusion.block import BlockResult, FrameBlock
 from fusion.config import FusionConfig
 from fusion.engine import FusionStep
 from fusion.errors import FusionError
@@ -18,10 +19,18 @@ from fusion.smoother import SmoothedFusion, SmoothedTrack
 
 
 class FusionMethod(Protocol):
-    """A streaming method: built for S sensors and J joints, fed one frame group at a time."""
+    """A streaming method: built for S sensors and J joints, fed one frame group at a time
+    (`step`, live use) or a block of frames at a time (`run_block`, a session): both advance
+    the same filter state, so a session cut into blocks of any size fuses as one stepped
+    frame by frame."""
 
     def step(self, group: FrameGroup) -> StepResult:
         """Fuse ``group`` and return the estimate with its intermediates."""
+        ...
+
+    def run_block(self, block: FrameBlock) -> BlockResult:
+        """Fuse the frames of ``block`` in order and return every intermediate of each, by
+        name, with a leading frame axis."""
         ...
 
 

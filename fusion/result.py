@@ -3,37 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 
 
-class Scores(NamedTuple):
-    """How a method scored each observation (S, J), and which joints it called fast (J,)."""
-
-    d2: np.ndarray
-    likelihood: np.ndarray
-    vote: np.ndarray
-    likelihood_noise: np.ndarray
-    noise: np.ndarray
-    fast: np.ndarray
-    theta: np.ndarray
-
-
-class Estimate(NamedTuple):
-    """What a method's correction leaves: the innovation and the estimate with its variances."""
-
-    innovation: np.ndarray
-    position: np.ndarray
-    velocity: np.ndarray
-    position_variance: np.ndarray
-    velocity_variance: np.ndarray
-    position_velocity_covariance: np.ndarray
-
-
 @dataclass(slots=True)
 class StepResult:
-    """One frame group's outcome, every array freshly allocated (safe to keep).
+    """One frame group's outcome, built by keyword. From ``step`` every array is fresh (safe to
+    keep); from `fusion.BlockResult.frame` they are views into that block's fresh arrays.
 
     Shapes: S sensors, J joints. Per-observation (S, J) arrays are indexed by the joint an
     observation was fused into: for a ``swapped`` sensor, column "left elbow" holds what it
@@ -88,29 +65,3 @@ class StepResult:
     reinitialised: np.ndarray
     """(J,) bool: the joint was (re)initialised from this frame's observations (first sighting,
     or unseen longer than ``reinit_after_s``)."""
-
-    @classmethod
-    def assemble(
-        cls,
-        t_ns: int,
-        dt_s: float,
-        scores: Scores,
-        fused_measurement: np.ndarray,
-        fused_noise: np.ndarray,
-        estimate: Estimate,
-        reinitialised: np.ndarray,
-        swapped: np.ndarray,
-    ) -> StepResult:
-        """The result from its parts, as every method produces them. The fields are declared in
-        the order of the parts (`Scores`, then `Estimate`), so the parts are passed positionally:
-        this runs once per frame for every method."""
-        return cls(
-            t_ns,
-            dt_s,
-            *scores,
-            swapped,
-            fused_measurement,
-            fused_noise,
-            *estimate,
-            reinitialised,
-        )

@@ -43,16 +43,8 @@ def test_only_the_reference_uses_filterpy(path):
     uses_filterpy = "filterpy" in imported(path)
     assert uses_filterpy == (path.name == "reference.py")
     if path.name == "reference.py":
-        engine_modules = {
-            "engine",
-            "noise",
-            "kalman",
-            "tracker",
-            "timing",
-            "baselines",
-            "viewpoint",
-        }
-        engine_modules |= {"smoother", "chisquare", "methods"}
+        engine_modules = {"engine", "kernel", "block", "runner", "baselines", "smoother"}
+        engine_modules |= {"chisquare", "methods"}
         assert not {f"fusion.{m}" for m in engine_modules} & imported_modules(path)
 
 

@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 from fusion_builders import FRAME_NS, Scene, make_group
 
-from fusion import FusionConfig, FusionError, FusionStep, StepResult, TrackingState
-from fusion.result import Estimate, Scores
+from fusion import (
+    BlockResult,
+    FusionConfig,
+    FusionError,
+    FusionStep,
+    StepResult,
+    TrackingState,
+)
 
 DT = FRAME_NS * 1e-9
 A = np.array([0.0, 1.0, 3.0])
@@ -181,7 +187,7 @@ def test_frames_without_observations_only_predict():
     for frame in range(4):
         z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
         before = step.step(make_group(frame * FRAME_NS, z))
-    (pp, pv), (_, vv) = step.filter.bank.covariances()[0]
+    (pp, pv), (_, vv) = step.covariances()[0]
     dt = 2 * DT
     q = DEFAULT.q_accel
     result = step.step(make_group(5 * FRAME_NS, np.full((2, 1, 3), np.nan)))
@@ -259,8 +265,8 @@ def test_dropouts_and_a_dead_sensor_keep_the_filter_finite_and_on_track():
     errors = []
     for frame, group in enumerate(recording.frames(300)):
         result = step.step(group)
-        assert np.isfinite(step.filter.bank.state).all()
-        assert (np.linalg.eigvalsh(step.filter.bank.covariances()) > 0).all()
+        assert np.isfinite(np.stack((step.state.position, step.state.velocity))).all()
+        assert (np.linalg.eigvalsh(step.covariances()) > 0).all()
         if frame > 150:  # the last sensor is dead by now
             assert not group.valid[-1].any()
             assert np.isfinite(result.position).all()
@@ -275,7 +281,7 @@ def test_results_are_fresh_arrays():
     second = step.step(make_group(FRAME_NS, z + 0.01))
     for name in ("position", "velocity", "position_variance", "velocity_variance", "noise"):
         assert not np.shares_memory(getattr(first, name), getattr(second, name)), name
-    assert not np.shares_memory(second.position, step.filter.bank.state)
+    assert not np.shares_memory(second.position, step.state.position)
 
 
 def test_a_group_of_the_wrong_shape_is_refused():
@@ -284,7 +290,5 @@ def test_a_group_of_the_wrong_shape_is_refused():
         step.step(make_group(0, np.zeros((3, 3, 3))))
 
 
-def test_result_fields_are_declared_in_the_order_assemble_passes_them():
-    names = [f.name for f in dataclasses.fields(StepResult)]
-    parts = ["t_ns", "dt_s", *Scores._fields, "swapped", "fused_measurement", "fused_noise"]
-    assert names == [*parts, *Estimate._fields, "reinitialised"]
+def test_a_block_result_has_every_step_result_field_by_name():
+    assert BlockResult._fields == tuple(f.name for f in dataclasses.fields(StepResult))

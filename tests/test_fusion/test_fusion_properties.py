@@ -9,7 +9,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from fusion import CentreKF, FrameGroup, FusionConfig, FusionStep, Gated, SensorGeometry
+from fusion import (
+    CentreKF,
+    FrameGroup,
+    FusionConfig,
+    FusionStep,
+    Gated,
+    KernelMethod,
+    SensorGeometry,
+)
 
 PRESETS = st.sampled_from([FusionConfig.preset("default"), FusionConfig.preset("paper")])
 
@@ -34,8 +42,9 @@ def sequences(draw: st.DrawFn) -> list[FrameGroup]:
     return [FrameGroup(int(t), positions[k], states[k], valid[k]) for k, t in enumerate(times)]
 
 
-def assert_filter_sound(bank_state: np.ndarray, covariances: np.ndarray) -> None:
-    assert np.isfinite(bank_state).all()
+def assert_filter_sound(method: KernelMethod) -> None:
+    assert np.isfinite(method.state.position).all() and np.isfinite(method.state.velocity).all()
+    covariances = method.covariances()
     np.testing.assert_array_equal(covariances, covariances.transpose(0, 2, 1))
     assert (np.linalg.eigvalsh(covariances) > 0).all()
 
@@ -77,7 +86,7 @@ def test_fusion_state_stays_finite_and_p_positive_definite(config, groups, data)
     ever_seen = np.zeros(n_joints, dtype=bool)
     for group in groups:
         result = step.step(group)
-        assert_filter_sound(step.filter.bank.state, step.filter.bank.covariances())
+        assert_filter_sound(step)
         if geometry is None or not config.swap_correction:
             assert not result.swapped.any()
         observed = relabelled(group.valid & (group.tracking_state > 0), result.swapped, geometry)
@@ -99,7 +108,7 @@ def test_baseline_filter_state_stays_finite_and_p_positive_definite(config, grou
     step = method(config, n_sensors, n_joints)
     for group in groups:
         result = step.step(group)
-        assert_filter_sound(step.filter.bank.state, step.filter.bank.covariances())
+        assert_filter_sound(step)
         observed = group.valid & (group.tracking_state > 0)
         if method is Gated:  # every observation is accepted (r0) or rejected (weight zero)
             np.testing.assert_array_equal(~np.isnan(result.noise), observed)

@@ -58,7 +58,7 @@ def test_engine_matches_filterpy_reference(name, seed):
     reference = FilterpyReference(config, n_sensors, n_joints)
     seen = {"fast": 0, "discontinuous": 0, "reinitialised": 0, "inferred": 0}
     for frame, group in enumerate(Scene(seed, n_sensors, n_joints).frames(n_frames)):
-        nudge_off_threshold(group, engine.filter.position, config.theta_f)
+        nudge_off_threshold(group, engine.state.position, config.theta_f)
         expected = reference.step(group)
         result = engine.step(group)
         assert_same(result, expected, frame)

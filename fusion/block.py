@@ -1,0 +1,376 @@
+"""The records the kernel reads and writes, by field name: a block of frames in (`FrameBlock`),
+every intermediate of it out (`BlockResult`), the filter state carried between blocks
+(`FilterState`), the rig (`Rig`) and the constants (`PARAMS`, built by `kernel_params`).
+
+They are `typing.NamedTuple`s of numpy arrays because numba passes those to compiled code as
+they are, fields by name; the methods on them run in Python only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from fusion.config import FusionConfig
+from fusion.errors import FusionError
+from fusion.frames import FrameGroup
+from fusion.geometry import SensorGeometry
+from fusion.result import StepResult
+
+NEVER_NS = np.iinfo(np.int64).min // 2
+"""Last-seen time of a joint never observed: far enough in the past that any gap exceeds the
+re-initialisation limit, near enough that ``t_ns - NEVER_NS`` cannot overflow int64."""
+
+
+class FrameBlock(NamedTuple):
+    """A block of n frame groups of one body, S sensors, J joints (the frame contract of
+    `FrameGroup`, stacked): what `run_block` of every method takes."""
+
+    t_ns: np.ndarray
+    """(n,) int64 grid time of each frame, ns, on the session clock."""
+    positions: np.ndarray
+    """(n, S, J, 3) float64 joint positions in the global frame, m (NaN where invalid)."""
+    tracking_state: np.ndarray
+    """(n, S, J) uint8 `TrackingState` values."""
+    valid: np.ndarray
+    """(n, S, J) bool: the sensor contributed this joint to the frame."""
+
+    @classmethod
+    def from_groups(cls, groups: Sequence[FrameGroup]) -> FrameBlock:
+        """The frame groups ``groups`` (at least one, all of one shape) stacked into a block."""
+        if not groups:
+            raise FusionError("a frame block needs at least one frame group")
+        return cls(
+            t_ns=np.array([g.t_ns for g in groups], dtype=np.int64),
+            positions=np.stack([g.positions for g in groups]).astype(np.float64, copy=False),
+            tracking_state=np.stack([g.tracking_state for g in groups]).astype(
+                np.uint8, copy=False
+            ),
+            valid=np.stack([g.valid for g in groups]).astype(np.bool_, copy=False),
+        )
+
+    @classmethod
+    def from_group(cls, group: FrameGroup) -> FrameBlock:
+        """One frame group as a block of one frame (views where the arrays allow)."""
+        return cls(
+            t_ns=np.array([group.t_ns], dtype=np.int64),
+            positions=group.positions[None],
+            tracking_state=group.tracking_state[None],
+            valid=group.valid[None],
+        )
+
+    @property
+    def n_frames(self) -> int:
+        """n, the number of frames (``len`` is the tuple's: 4 fields)."""
+        return int(self.t_ns.shape[0])
+
+    def group(self, k: int) -> FrameGroup:
+        """Frame ``k`` as a `FrameGroup` (views)."""
+        return FrameGroup(
+            int(self.t_ns[k]), self.positions[k], self.tracking_state[k], self.valid[k]
+        )
+
+
+def checked_block(block: FrameBlock, n_sensors: int, n_joints: int) -> FrameBlock:
+    """``block`` in the kernel's fixed types (int64, float64, uint8, bool, C order, writeable:
+    copies only where it is not already), or `FusionError` if its shapes do not fit a method
+    built for ``n_sensors`` sensors and ``n_joints`` joints."""
+    try:
+        n = block.t_ns.shape[0]
+        shapes_fit = (
+            block.t_ns.shape == (n,)
+            and block.positions.shape == (n, n_sensors, n_joints, 3)
+            and block.tracking_state.shape == (n, n_sensors, n_joints)
+            and block.valid.shape == (n, n_sensors, n_joints)
+        )
+    except AttributeError as err:
+        raise FusionError("FrameBlock fields must be numpy arrays") from err
+    if not shapes_fit:
+        raise FusionError(
+            f"frame block has positions {block.positions.shape}, tracking_state "
+            f"{block.tracking_state.shape}, valid {block.valid.shape}, t_ns {block.t_ns.shape}; "
+            f"the method was built for (n, {n_sensors}, {n_joints}[, 3])"
+        )
+    return FrameBlock(
+        t_ns=_fixed(block.t_ns, np.int64),
+        positions=_fixed(block.positions, np.float64),
+        tracking_state=_fixed(block.tracking_state, np.uint8),
+        valid=_fixed(block.valid, np.bool_),
+    )
+
+
+def _fixed(array: np.ndarray, dtype: type) -> np.ndarray:
+    """``array`` itself if it is C-contiguous, writeable and of ``dtype``, else such a copy: one
+    array type per field, so the kernel compiles once."""
+    if array.dtype == dtype and array.flags.c_contiguous and array.flags.writeable:
+        return array
+    return np.array(array, dtype=dtype, order="C")
+
+
+class BlockResult(NamedTuple):
+    """Every intermediate of a block of n frames, by name: the fields of `StepResult`, each with
+    a leading frame axis (shapes: n frames, S sensors, J joints; see `StepResult` for what
+    each means). Every array is fresh per block; `frame` views one frame as a `StepResult`."""
+
+    t_ns: np.ndarray
+    """(n,) int64."""
+    dt_s: np.ndarray
+    """(n,) float64."""
+    d2: np.ndarray
+    """(n, S, J) float64."""
+    likelihood: np.ndarray
+    """(n, S, J) float64."""
+    vote: np.ndarray
+    """(n, S, J) int8."""
+    likelihood_noise: np.ndarray
+    """(n, S, J) float64."""
+    noise: np.ndarray
+    """(n, S, J) float64."""
+    fast: np.ndarray
+    """(n, J) bool."""
+    theta: np.ndarray
+    """(n, S, J) float64."""
+    swapped: np.ndarray
+    """(n, S) bool."""
+    fused_measurement: np.ndarray
+    """(n, J, 3) float64."""
+    fused_noise: np.ndarray
+    """(n, J) float64."""
+    innovation: np.ndarray
+    """(n, J, 3) float64."""
+    position: np.ndarray
+    """(n, J, 3) float64."""
+    velocity: np.ndarray
+    """(n, J, 3) float64."""
+    position_variance: np.ndarray
+    """(n, J) float64."""
+    velocity_variance: np.ndarray
+    """(n, J) float64."""
+    position_velocity_covariance: np.ndarray
+    """(n, J) float64."""
+    reinitialised: np.ndarray
+    """(n, J) bool."""
+
+    @classmethod
+    def empty(cls, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
+        """Uninitialised arrays for the kernel to fill (it writes every entry)."""
+        per_observation = (n_frames, n_sensors, n_joints)
+        per_joint, per_joint_3d = (n_frames, n_joints), (n_frames, n_joints, 3)
+        return cls(
+            t_ns=np.empty(n_frames, dtype=np.int64),
+            dt_s=np.empty(n_frames),
+            d2=np.empty(per_observation),
+            likelihood=np.empty(per_observation),
+            vote=np.empty(per_observation, dtype=np.int8),
+            likelihood_noise=np.empty(per_observation),
+            noise=np.empty(per_observation),
+            fast=np.empty(per_joint, dtype=np.bool_),
+            theta=np.empty(per_observation),
+            swapped=np.empty((n_frames, n_sensors), dtype=np.bool_),
+            fused_measurement=np.empty(per_joint_3d),
+            fused_noise=np.empty(per_joint),
+            innovation=np.empty(per_joint_3d),
+            position=np.empty(per_joint_3d),
+            velocity=np.empty(per_joint_3d),
+            position_variance=np.empty(per_joint),
+            velocity_variance=np.empty(per_joint),
+            position_velocity_covariance=np.empty(per_joint),
+            reinitialised=np.empty(per_joint, dtype=np.bool_),
+        )
+
+    @property
+    def n_frames(self) -> int:
+        """n, the number of frames (``len`` is the tuple's: the number of fields)."""
+        return int(self.t_ns.shape[0])
+
+    def frame(self, k: int) -> StepResult:
+        """Frame ``k`` as a `StepResult` whose arrays are views into this block."""
+        return StepResult(
+            t_ns=int(self.t_ns[k]),
+            dt_s=float(self.dt_s[k]),
+            d2=self.d2[k],
+            likelihood=self.likelihood[k],
+            vote=self.vote[k],
+            likelihood_noise=self.likelihood_noise[k],
+            noise=self.noise[k],
+            fast=self.fast[k],
+            theta=self.theta[k],
+            swapped=self.swapped[k],
+            fused_measurement=self.fused_measurement[k],
+            fused_noise=self.fused_noise[k],
+            innovation=self.innovation[k],
+            position=self.position[k],
+            velocity=self.velocity[k],
+            position_variance=self.position_variance[k],
+            velocity_variance=self.velocity_variance[k],
+            position_velocity_covariance=self.position_velocity_covariance[k],
+            reinitialised=self.reinitialised[k],
+        )
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Every field by name."""
+        return {name: getattr(self, name) for name in self._fields}
+
+
+class FilterState(NamedTuple):
+    """What a filtered method carries from frame to frame (and block to block): per joint the
+    posterior (position, velocity and the per-axis covariance entries pp, pv, vv, the same for
+    the three axes), when it was last observed and whether ever, the frame clock, and the
+    ``gated`` baseline's count of consecutive frames with nothing accepted."""
+
+    position: np.ndarray
+    """(J, 3) float64, m: the posterior between frames, the prediction within one."""
+    velocity: np.ndarray
+    """(J, 3) float64, m/s; stays 0 with the position model."""
+    pp: np.ndarray
+    """(J,) float64 position variance per axis, m^2."""
+    pv: np.ndarray
+    """(J,) float64 position-velocity covariance per axis, m^2/s (0 with the position model)."""
+    vv: np.ndarray
+    """(J,) float64 velocity variance per axis, (m/s)^2 (0 with the position model)."""
+    last_seen_ns: np.ndarray
+    """(J,) int64 time the joint was last observed, ns (`NEVER_NS` if never)."""
+    initialised: np.ndarray
+    """(J,) bool: the joint has been observed at least once, so it has an estimate."""
+    clock: np.ndarray
+    """(2,) int64: [1 once a frame was seen, else 0; time of the last frame, ns]."""
+    rejected: np.ndarray
+    """(J,) int64 frames in a row the joint was observed and the gate accepted nothing."""
+
+    @classmethod
+    def start(cls, config: FusionConfig, n_joints: int) -> FilterState:
+        """The state before the first frame: every joint unseen, at the initial variances."""
+        constant_velocity = config.motion_model == "constant_velocity"
+        return cls(
+            position=np.zeros((n_joints, 3)),
+            velocity=np.zeros((n_joints, 3)),
+            pp=np.full(n_joints, config.initial_position_variance),
+            pv=np.zeros(n_joints),
+            vv=np.full(n_joints, config.initial_velocity_variance if constant_velocity else 0.0),
+            last_seen_ns=np.full(n_joints, NEVER_NS, dtype=np.int64),
+            initialised=np.zeros(n_joints, dtype=np.bool_),
+            clock=np.zeros(2, dtype=np.int64),
+            rejected=np.zeros(n_joints, dtype=np.int64),
+        )
+
+    def covariances(self, constant_velocity: bool) -> np.ndarray:
+        """(J, n, n) per-axis covariance of every joint, n = 2 (constant velocity) or 1."""
+        if not constant_velocity:
+            return self.pp[:, None, None].copy()
+        rows = (np.stack([self.pp, self.pv], axis=1), np.stack([self.pv, self.vv], axis=1))
+        return np.stack(rows, axis=1)
+
+
+class Rig(NamedTuple):
+    """The geometry swap correction and adaptive theta need, as the kernel reads it."""
+
+    mirror: np.ndarray
+    """(J,) int64: the joint each joint's label swaps with (itself if unpaired)."""
+    torso: np.ndarray
+    """(4,) int64: left shoulder, right shoulder, left hip, right hip."""
+    sensor_positions: np.ndarray
+    """(S, 3) float64, m."""
+    sensor_axes: np.ndarray
+    """(S, 3) float64, unit viewing directions."""
+
+    @classmethod
+    def of(cls, geometry: SensorGeometry | None, n_sensors: int, n_joints: int) -> Rig:
+        """The rig of ``geometry`` (checked against the method's sensors and joints); without
+        one, no pairs and zero coordinates, which nothing reads (the switches are off)."""
+        mirror = np.arange(n_joints, dtype=np.int64)
+        if geometry is None:
+            zeros = np.zeros((n_sensors, 3))
+            return cls(mirror, np.zeros(4, dtype=np.int64), zeros, zeros.copy())
+        geometry.check(n_sensors, n_joints)
+        left, right = geometry.left_right.T
+        mirror[left], mirror[right] = right, left
+        return cls(
+            mirror=mirror,
+            torso=np.array(geometry.torso, dtype=np.int64),
+            sensor_positions=np.array(geometry.sensor_positions, dtype=np.float64),
+            sensor_axes=np.array(geometry.sensor_axes, dtype=np.float64),
+        )
+
+
+class History(NamedTuple):
+    """The forward posteriors of K frames that RTS smoothing needs, smoothed in place."""
+
+    position: np.ndarray
+    """(K, J, 3) float64."""
+    velocity: np.ndarray
+    """(K, J, 3) float64 (NaN with the position model)."""
+    pp: np.ndarray
+    """(K, J) float64 (NaN where the joint has no estimate yet)."""
+    pv: np.ndarray
+    """(K, J) float64."""
+    vv: np.ndarray
+    """(K, J) float64."""
+    dt_s: np.ndarray
+    """(K,) float64: the interval of the transition into each frame."""
+    restarted: np.ndarray
+    """(K, J) bool: the joint's chain starts afresh at this frame."""
+
+
+PARAMS = np.dtype(
+    [
+        ("constant_velocity", np.bool_),
+        ("q_accel", np.float64),
+        ("q_position", np.float64),
+        ("theta_f", np.float64),
+        ("r0", np.float64),
+        ("l_min", np.float64),
+        ("likelihood_cap", np.float64),
+        ("discontinuity_gain", np.float64),
+        ("consensus_scoring", np.bool_),
+        ("inferred_gain", np.float64),
+        ("initial_position_variance", np.float64),
+        ("initial_velocity_variance", np.float64),
+        ("reinit_after_ns", np.int64),
+        ("nominal_dt_s", np.float64),
+        ("swap_correction", np.bool_),
+        ("adaptive_theta", np.bool_),
+        ("depth_noise_a", np.float64),
+        ("depth_noise_b", np.float64),
+        ("adaptive_theta_k", np.float64),
+        ("gate", np.float64),
+        ("gated_reinit_frames", np.int64),
+        ("confidence_weight_tracked", np.float64),
+        ("confidence_weight_inferred", np.float64),
+        ("reference", np.int64),
+        ("raw_weighting", np.int64),
+    ]
+)
+"""The constants the kernel reads, by name: `FusionConfig`'s, in fixed types, plus what is
+derived from them once (``likelihood_cap`` = -2 ln l_min, ``reinit_after_ns``, the ``gate``),
+the switches as they act (swap correction and adaptive theta only with a geometry), the
+reference sensor, and which raw baseline (``raw_weighting``: 0 centre, 1 average,
+2 confidence_average)."""
+
+
+def kernel_params(
+    config: FusionConfig,
+    *,
+    geometry: bool = False,
+    gate: float = math.nan,
+    reference: int = 0,
+    raw_weighting: int = 0,
+) -> np.ndarray:
+    """The one-entry `PARAMS` record array of ``config`` for the kernel. ``geometry``: the
+    method has a rig, so its swap correction and adaptive theta act as configured."""
+    params = np.zeros(1, dtype=PARAMS)
+    record = params[0]
+    for name in PARAMS.names:
+        if hasattr(config, name):
+            record[name] = getattr(config, name)
+    record["constant_velocity"] = config.motion_model == "constant_velocity"
+    record["likelihood_cap"] = -2.0 * math.log(config.l_min)
+    record["reinit_after_ns"] = round(config.reinit_after_s * 1e9)
+    record["swap_correction"] = geometry and config.swap_correction
+    record["adaptive_theta"] = geometry and config.adaptive_theta
+    record["gate"] = gate
+    record["reference"] = reference
+    record["raw_weighting"] = raw_weighting
+    return params

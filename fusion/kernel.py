@@ -1,0 +1,659 @@
+"""The fusion kernel: every method of docs/method.md as numba-compiled loops over frames,
+sensors and joints, in the method's order.
+
+One module on purpose: numba's on-disk cache (``cache=True``) checks the source file of each
+compiled function, not of the functions it calls, so a kernel split over files could load a
+stale machine-code copy of a callee after an edit. Here, any edit recompiles everything.
+
+Conventions. Every function takes arrays and scalars only (no Python objects), in fixed types:
+float64 coordinates, int64 times in ns, uint8 tracking states, bool masks. The inputs come in
+`fusion.block.FrameBlock` records, the outputs go to a `fusion.block.BlockResult` (leading frame
+axis ``k``), the filter state lives in a `fusion.block.FilterState` the caller keeps between
+blocks, and the constants in a one-entry `fusion.block.PARAMS` record, ``cfg``: all four are
+read by field name. Per joint and axis the state is [p, v] (constant velocity) or p (position
+model), and the three axes share one covariance, kept as its entries pp, pv, vv (pv = vv = 0
+with the position model), exactly (docs/method.md, "State model").
+
+Reading order: the equations as scalar functions (clock, predict, likelihood noise, vote,
+discontinuity, consensus, inferred gain, fuse, update, swap correction, adaptive theta), then
+``fusion_block``, the proposed method frame by frame, then the baselines and the RTS smoother.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+NAN = math.nan
+INFERRED = 1
+"""The Kinect tracking state of an inferred joint; 0 is not tracked, 2 and above tracked."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Time: the measured interval, and which joints have a prediction worth scoring against.
+
+
+@njit(cache=True)
+def measured_dt(clock: np.ndarray, t_ns: np.int64, nominal_dt_s: float) -> float:
+    """dt = (t - t_prev) 1e-9 s, measured so a dropped frame widens it; the nominal interval on
+    the first frame or when the timestamp does not advance. ``clock`` is [ticked, t_prev]."""
+    started, last = clock[0], clock[1]
+    clock[0], clock[1] = 1, t_ns
+    if started == 0 or t_ns <= last:
+        return nominal_dt_s
+    return (t_ns - last) * 1e-9
+
+
+@njit(cache=True)
+def is_fresh(last_seen_ns: np.int64, t_ns: np.int64, reinit_after_ns: np.int64) -> bool:
+    """A joint observed within ``reinit_after_s`` has a prediction to score against; one never
+    seen, or unseen longer, is due for (re)initialisation when observed."""
+    return last_seen_ns >= t_ns - reinit_after_ns
+
+
+# ---------------------------------------------------------------------------------------------
+# Kalman filter of one joint: predict, update with the fused measurement, restart, estimate.
+
+
+@njit(cache=True)
+def predict(state, j: int, dt: float, cfg) -> None:  # noqa: ANN001
+    """x- = F x, P- = F P F^T + Q over ``dt``.
+
+    Constant velocity, per axis F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]:
+    p += dt v; pp += 2 dt pv + dt^2 vv + q dt^3/3; pv += dt vv + q dt^2/2; vv += q dt.
+    Position model: F = 1, Q = q_position dt: pp += q_position dt."""
+    if cfg.constant_velocity:
+        q = cfg.q_accel
+        for a in range(3):
+            state.position[j, a] += dt * state.velocity[j, a]
+        pp, pv, vv = state.pp[j], state.pv[j], state.vv[j]
+        state.pp[j] = (pp + 2.0 * dt * pv + dt * dt * vv) + q * (dt**3 / 3)
+        state.pv[j] = (pv + dt * vv) + q * (dt * dt / 2)
+        state.vv[j] = vv + q * dt
+    else:
+        state.pp[j] += cfg.q_position * dt
+
+
+@njit(cache=True)
+def update(state, j: int, information: float, weighted_sum: np.ndarray, cfg) -> None:  # noqa: ANN001
+    """The Kalman update with the fused measurement z = b / W, R = 1 / W, written in W and b.
+
+    Constant velocity: K = [pp, pv] / (pp + R) = [pp, pv] W / (1 + pp W), x += K (z - p) =
+    [pp, pv] (b - W p) / (1 + pp W); P = (I - K H) P- gives pp / (1 + pp W), pv / (1 + pp W),
+    vv - pv^2 W / (1 + pp W). Position model: K = pp W / (1 + pp W), pp = pp / (1 + pp W)."""
+    pp, pv = state.pp[j], state.pv[j]
+    if cfg.constant_velocity:
+        denominator = 1.0 + pp * information
+        gain_p, gain_v = pp / denominator, pv / denominator
+        for a in range(3):
+            residual = weighted_sum[a] - information * state.position[j, a]
+            state.position[j, a] += gain_p * residual
+            state.velocity[j, a] += gain_v * residual
+        state.vv[j] -= gain_v * pv * information
+        state.pp[j], state.pv[j] = gain_p, gain_v
+    else:
+        scale = 1.0 / (1.0 + pp * information)
+        for a in range(3):
+            residual = weighted_sum[a] - information * state.position[j, a]
+            state.position[j, a] += (pp * scale) * residual
+        state.pp[j] = pp * scale
+
+
+@njit(cache=True)
+def restart(state, j: int, position: np.ndarray, cfg) -> None:  # noqa: ANN001
+    """(Re)initialise joint ``j`` at ``position``, at rest, with the initial variances."""
+    for a in range(3):
+        state.position[j, a] = position[a]
+        state.velocity[j, a] = 0.0
+    state.pp[j] = cfg.initial_position_variance
+    state.pv[j] = 0.0
+    state.vv[j] = cfg.initial_velocity_variance if cfg.constant_velocity else 0.0
+
+
+@njit(cache=True)
+def publish_estimate(state, j: int, out, k: int, cfg) -> None:  # noqa: ANN001
+    """Write joint ``j``'s posterior into frame ``k`` of ``out``: NaN while the joint was never
+    observed, and NaN for what the position model does not have (velocity, vv, pv)."""
+    known = state.initialised[j]
+    has_velocity = known and cfg.constant_velocity
+    for a in range(3):
+        out.position[k, j, a] = state.position[j, a] if known else NAN
+        out.velocity[k, j, a] = state.velocity[j, a] if has_velocity else NAN
+    out.position_variance[k, j] = state.pp[j] if known else NAN
+    out.velocity_variance[k, j] = state.vv[j] if has_velocity else NAN
+    out.position_velocity_covariance[k, j] = state.pv[j] if has_velocity else NAN
+
+
+@njit(cache=True)
+def sight(state, j: int, seen: bool, fresh: bool, t_ns: np.int64) -> bool:  # noqa: ANN001
+    """Record whether joint ``j`` is ``seen`` at ``t_ns``; return whether it is due for
+    (re)initialisation: seen now and not ``fresh``."""
+    if seen:
+        state.last_seen_ns[j] = t_ns
+        state.initialised[j] = True
+    return seen and not fresh
+
+
+# ---------------------------------------------------------------------------------------------
+# The observation: which entries are observations, and distances.
+
+
+@njit(cache=True)
+def is_observation(frames, k: int, s: int, j: int) -> bool:  # noqa: ANN001
+    """An entry is an observation when valid, tracked at all (state not 0) and finite."""
+    if not frames.valid[k, s, j] or frames.tracking_state[k, s, j] == 0:
+        return False
+    p = frames.positions[k, s, j]
+    return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
+
+
+@njit(cache=True)
+def squared_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """||a - b||^2 of two 3-vectors."""
+    x, y, z = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return x * x + y * y + z * z
+
+
+# ---------------------------------------------------------------------------------------------
+# The noise rules (docs/method.md "Likelihood noise", "Motion vote", ...).
+
+
+@njit(cache=True)
+def mahalanobis_d2(z: np.ndarray, centre: np.ndarray, innovation_variance: float) -> float:
+    """d2 = ||z - c||^2 / (P-_pos + r0): the squared Mahalanobis distance under the isotropic
+    innovation covariance S = (P-_pos + r0) I3."""
+    return squared_distance(z, centre) / innovation_variance
+
+
+@njit(cache=True)
+def likelihood(d2: float) -> float:
+    """The normalised likelihood l = exp(-d2 / 2), in (0, 1]."""
+    return math.exp(-0.5 * d2)
+
+
+@njit(cache=True)
+def likelihood_noise(d2: float, cfg) -> float:  # noqa: ANN001
+    """r = r0 / max(l, l_min): the less likely the observation, the noisier."""
+    return cfg.r0 / max(likelihood(d2), cfg.l_min)
+
+
+@njit(cache=True)
+def motion_vote(moved2: float, theta: float) -> int:
+    """+1 moved when the observation is farther than theta from the previous estimate (its
+    squared distance ``moved2`` above theta^2), else -1 still."""
+    return 1 if moved2 > theta * theta else -1
+
+
+@njit(cache=True)
+def vote_threshold(z: np.ndarray, s: int, rig, cfg) -> float:  # noqa: ANN001
+    """theta_f, or with adaptive theta max(theta_f, k sigma(z)), sigma(z) = a + b z^2 the depth
+    noise at the observation's depth z along sensor ``s``'s axis."""
+    if not cfg.adaptive_theta:
+        return cfg.theta_f
+    depth = 0.0
+    for a in range(3):
+        depth += (z[a] - rig.sensor_positions[s, a]) * rig.sensor_axes[s, a]
+    sigma = cfg.depth_noise_a + cfg.depth_noise_b * depth * depth
+    return max(cfg.theta_f, cfg.adaptive_theta_k * sigma)
+
+
+@njit(cache=True)
+def discontinuity_noise(worst: float, cfg) -> float:  # noqa: ANN001
+    """A discontinuous observation (moved in a slow joint, still in a fast one) takes the
+    joint's largest likelihood noise times ``discontinuity_gain``."""
+    return worst * cfg.discontinuity_gain
+
+
+@njit(cache=True)
+def inferred_noise(noise: float, tracking_state: int, cfg) -> float:  # noqa: ANN001
+    """An inferred observation's final noise is multiplied by ``inferred_gain``."""
+    return noise * cfg.inferred_gain if tracking_state == INFERRED else noise
+
+
+# ---------------------------------------------------------------------------------------------
+# Swap correction (docs/method.md "Swap correction").
+
+
+@njit(cache=True)
+def facing_away(predicted: np.ndarray, torso: np.ndarray, sensor: np.ndarray) -> bool:
+    """The predicted torso faces away from ``sensor``: with left = (ls - rs + lh - rh) / 2 and
+    up = (ls + rs - lh - rh) / 2, the facing is left x up (right-handed), and the direction
+    from the torso centre to the sensor has a negative component along it."""
+    ls, rs, lh, rh = (
+        predicted[torso[0]],
+        predicted[torso[1]],
+        predicted[torso[2]],
+        predicted[torso[3]],
+    )
+    left = (ls - rs + lh - rh) / 2.0
+    up = (ls + rs - lh - rh) / 2.0
+    centre = (ls + rs + lh + rh) / 4.0
+    normal_x = left[1] * up[2] - left[2] * up[1]
+    normal_y = left[2] * up[0] - left[0] * up[2]
+    normal_z = left[0] * up[1] - left[1] * up[0]
+    to_x, to_y, to_z = sensor[0] - centre[0], sensor[1] - centre[1], sensor[2] - centre[2]
+    return normal_x * to_x + normal_y * to_y + normal_z * to_z < 0.0
+
+
+@njit(cache=True)
+def swap_decision(
+    frames,  # noqa: ANN001
+    k: int,
+    s: int,
+    observed: np.ndarray,
+    fresh: np.ndarray,
+    state,  # noqa: ANN001
+    rig,  # noqa: ANN001
+    cfg,  # noqa: ANN001
+) -> bool:
+    """Relabel sensor ``s``'s left/right joints: score each labelling of its paired
+    observations by sum min(d2, -2 ln l_min) under the prediction (the negative log of the
+    floored likelihood, doubled: lower is likelier), counting a joint only if it and its mirror
+    are fresh, and keep the likelier; on a tie, relabel exactly when the predicted torso (all
+    four joints fresh) faces away from the sensor."""
+    as_reported = relabelled = 0.0
+    cap = cfg.likelihood_cap
+    for j in range(observed.shape[1]):
+        m = rig.mirror[j]
+        if m == j or not observed[s, j] or not (fresh[j] and fresh[m]):
+            continue
+        z = frames.positions[k, s, j]
+        own = mahalanobis_d2(z, state.position[j], state.pp[j] + cfg.r0)
+        other = mahalanobis_d2(z, state.position[m], state.pp[m] + cfg.r0)
+        as_reported += min(own, cap)
+        relabelled += min(other, cap)
+    if relabelled != as_reported:
+        return relabelled < as_reported
+    for t in range(4):
+        if not fresh[rig.torso[t]]:
+            return False
+    return facing_away(state.position, rig.torso, rig.sensor_positions[s])
+
+
+# ---------------------------------------------------------------------------------------------
+# The proposed method, frame by frame.
+
+
+@njit(cache=True)
+def fusion_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+    """The proposed method (``default``, ``paper`` and every mix of switches) over the frames of
+    ``frames``, carrying ``state`` from frame to frame and writing every intermediate of frame
+    k into ``out[...][k]``. ``params`` is a one-entry `fusion.block.PARAMS` record array."""
+    cfg = params[0]
+    n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
+    scratch = frame_scratch(n_sensors, n_joints)
+    for k in range(frames.t_ns.shape[0]):
+        fusion_frame(frames, k, cfg, rig, state, out, scratch)
+
+
+@njit(cache=True)
+def frame_scratch(n_sensors: int, n_joints: int):  # noqa: ANN201
+    """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
+    observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
+    relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,) and the
+    weighted sum of a joint's observations (3,)."""
+    return (
+        np.empty((n_joints, 3)),
+        np.empty((n_sensors, n_joints), dtype=np.bool_),
+        np.empty((n_sensors, n_joints), dtype=np.bool_),
+        np.empty(n_joints, dtype=np.bool_),
+        np.empty((n_sensors, n_joints), dtype=np.bool_),
+        np.empty((n_sensors, n_joints, 3)),
+        np.empty((n_sensors, n_joints), dtype=np.uint8),
+        np.empty(3),
+        np.empty(3),
+    )
+
+
+@njit(cache=True)
+def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa: ANN001
+    """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
+    discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
+    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum = scratch
+    n_sensors, n_joints = observed.shape
+    t_ns = frames.t_ns[k]
+
+    # 1. Predict every joint over the measured dt, keeping the previous posterior for the vote.
+    dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
+    out.t_ns[k], out.dt_s[k] = t_ns, dt
+    for j in range(n_joints):
+        for a in range(3):
+            previous[j, a] = state.position[j, a]
+        predict(state, j, dt, cfg)
+        fresh[j] = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
+
+    # 2. Swap correction: relabel the left/right joints of the sensors that see the back.
+    for s in range(n_sensors):
+        for j in range(n_joints):
+            reported[s, j] = is_observation(frames, k, s, j)
+    for s in range(n_sensors):
+        swapped = cfg.swap_correction and swap_decision(
+            frames, k, s, reported, fresh, state, rig, cfg
+        )
+        out.swapped[k, s] = swapped
+        for j in range(n_joints):
+            source = rig.mirror[j] if swapped else j
+            observed[s, j] = reported[s, source]
+            tracking[s, j] = frames.tracking_state[k, s, source]
+            for a in range(3):
+                z[s, j, a] = frames.positions[k, s, source, a]
+
+    for j in range(n_joints):
+        seen = False
+        for s in range(n_sensors):
+            seen = seen or observed[s, j]
+        due = sight(state, j, seen, fresh[j], t_ns)
+        out.reinitialised[k, j] = due
+        predicted = state.position[j]
+        innovation_variance = state.pp[j] + cfg.r0
+
+        # 3. Likelihood noise, and 4. the motion vote of every observation.
+        votes = 0
+        worst = -math.inf
+        for s in range(n_sensors):
+            moved[s, j] = False
+            if not observed[s, j]:
+                out.d2[k, s, j] = out.likelihood[k, s, j] = NAN
+                out.likelihood_noise[k, s, j] = out.theta[k, s, j] = NAN
+                out.vote[k, s, j] = 0
+                continue
+            if due:  # no prediction to score against: noise r0, no vote
+                out.d2[k, s, j] = out.likelihood[k, s, j] = out.theta[k, s, j] = NAN
+                out.likelihood_noise[k, s, j] = cfg.r0
+                out.vote[k, s, j] = 0
+            else:
+                d2 = mahalanobis_d2(z[s, j], predicted, innovation_variance)
+                out.d2[k, s, j] = d2
+                out.likelihood[k, s, j] = likelihood(d2)
+                out.likelihood_noise[k, s, j] = likelihood_noise(d2, cfg)
+                theta = vote_threshold(z[s, j], s, rig, cfg)
+                vote = motion_vote(squared_distance(z[s, j], previous[j]), theta)
+                out.theta[k, s, j] = theta
+                out.vote[k, s, j] = vote
+                moved[s, j] = vote == 1
+                votes += vote
+            worst = max(worst, out.likelihood_noise[k, s, j])
+
+        # 5. Fast joint: its moved votes are more than half, i.e. they outnumber the still ones.
+        fast = votes > 0
+        out.fast[k, j] = fast
+
+        # 6. Consensus of a fast joint: the mean of its agreeing (moved) observations.
+        rescore = fast and cfg.consensus_scoring
+        if rescore:
+            count = 0
+            consensus[:] = 0.0
+            for s in range(n_sensors):
+                if moved[s, j]:
+                    count += 1
+                    for a in range(3):
+                        consensus[a] += z[s, j, a]
+            for a in range(3):
+                consensus[a] /= count
+
+        # 7. Final noise: discontinuity, consensus, inferred gain; 8. fuse by inverse variance.
+        information = 0.0
+        weighted_sum[:] = 0.0
+        for s in range(n_sensors):
+            if not observed[s, j]:
+                out.noise[k, s, j] = NAN
+                continue
+            if moved[s, j] != fast:
+                noise = discontinuity_noise(worst, cfg)
+            elif rescore and moved[s, j]:
+                noise = likelihood_noise(
+                    mahalanobis_d2(z[s, j], consensus, innovation_variance), cfg
+                )
+            else:
+                noise = out.likelihood_noise[k, s, j]
+            noise = inferred_noise(noise, tracking[s, j], cfg)
+            out.noise[k, s, j] = noise
+            weight = 1.0 / noise
+            information += weight
+            for a in range(3):
+                weighted_sum[a] += weight * z[s, j, a]
+
+        fused_noise = 1.0 / information if seen else NAN
+        out.fused_noise[k, j] = fused_noise
+        for a in range(3):
+            out.fused_measurement[k, j, a] = weighted_sum[a] * fused_noise
+
+        # 9. Update with the fused measurement; restart a due joint there.
+        correct(state, j, seen, due, information, weighted_sum, out, k, cfg)
+
+
+@njit(cache=True)
+def correct(
+    state,  # noqa: ANN001
+    j: int,
+    seen: bool,
+    due: bool,
+    information: float,
+    weighted_sum: np.ndarray,
+    out,  # noqa: ANN001
+    k: int,
+    cfg,  # noqa: ANN001
+) -> None:
+    """Joint ``j``'s correction with its fused measurement z (``out.fused_measurement[k, j]``,
+    NaN when unseen), given as information W and weighted sum b: the innovation z - x-_pos (NaN
+    without a measurement or on restart), the Kalman update, or the restart of a ``due`` joint
+    at z, and the posterior into frame ``k`` of ``out``."""
+    fused = out.fused_measurement[k, j]
+    for a in range(3):
+        out.innovation[k, j, a] = NAN if due else fused[a] - state.position[j, a]
+    if due:
+        restart(state, j, fused, cfg)
+    elif seen:
+        update(state, j, information, weighted_sum, cfg)
+    publish_estimate(state, j, out, k, cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Baselines (docs/method.md "Baselines").
+
+
+@njit(cache=True)
+def no_scores(out, k: int, with_d2: bool) -> None:  # noqa: ANN001
+    """The intermediates a baseline does not compute: NaN scores (and d2 unless ``with_d2``),
+    no votes, not fast, not swapped."""
+    n_sensors, n_joints = out.vote.shape[1], out.vote.shape[2]
+    for s in range(n_sensors):
+        out.swapped[k, s] = False
+        for j in range(n_joints):
+            if not with_d2:
+                out.d2[k, s, j] = NAN
+            out.likelihood[k, s, j] = out.likelihood_noise[k, s, j] = NAN
+            out.theta[k, s, j] = out.noise[k, s, j] = NAN
+            out.vote[k, s, j] = 0
+    for j in range(n_joints):
+        out.fast[k, j] = False
+
+
+@njit(cache=True)
+def raw_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+    """``centre``, ``average`` and ``confidence_average``: each frame's observations combined
+    into the estimate without a filter. Joint j's estimate is sum w_i z_i / sum w_i over its
+    observations, NaN where no weight: ``centre`` w = 1 for the reference sensor only,
+    ``average`` w = 1, ``confidence_average`` w = confidence_weight_tracked or, inferred,
+    confidence_weight_inferred. ``cfg.raw_weighting`` picks: 0 centre, 1 average, 2 confidence."""
+    cfg = params[0]
+    n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
+    for k in range(frames.t_ns.shape[0]):
+        out.t_ns[k] = frames.t_ns[k]
+        out.dt_s[k] = measured_dt(state.clock, frames.t_ns[k], cfg.nominal_dt_s)
+        no_scores(out, k, False)
+        for j in range(n_joints):
+            total = 0.0
+            mean = np.zeros(3)
+            for s in range(n_sensors):
+                if not is_observation(frames, k, s, j):
+                    continue
+                if cfg.raw_weighting == 0:
+                    weight = 1.0 if s == cfg.reference else 0.0
+                elif cfg.raw_weighting == 1:
+                    weight = 1.0
+                elif frames.tracking_state[k, s, j] == INFERRED:
+                    weight = cfg.confidence_weight_inferred
+                else:
+                    weight = cfg.confidence_weight_tracked
+                total += weight
+                for a in range(3):
+                    mean[a] += weight * frames.positions[k, s, j, a]
+            for a in range(3):
+                value = mean[a] / total if total > 0.0 else NAN
+                out.position[k, j, a] = out.fused_measurement[k, j, a] = value
+                out.innovation[k, j, a] = out.velocity[k, j, a] = NAN
+            out.fused_noise[k, j] = out.position_variance[k, j] = NAN
+            out.velocity_variance[k, j] = out.position_velocity_covariance[k, j] = NAN
+            out.reinitialised[k, j] = False
+
+
+@njit(cache=True)
+def centre_kf_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+    """``centre_kf``: the reference sensor alone through the fusion step's Kalman filter, with
+    the fixed noise r0 for every observation (no likelihood, no votes, no inferred gain)."""
+    cfg = params[0]
+    n_joints = frames.valid.shape[2]
+    ref = cfg.reference
+    weighted_sum = np.zeros(3)
+    for k in range(frames.t_ns.shape[0]):
+        t_ns = frames.t_ns[k]
+        dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
+        out.t_ns[k], out.dt_s[k] = t_ns, dt
+        no_scores(out, k, False)
+        for j in range(n_joints):
+            predict(state, j, dt, cfg)
+            fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
+            seen = is_observation(frames, k, ref, j)
+            due = sight(state, j, seen, fresh, t_ns)
+            out.reinitialised[k, j] = due
+            # the fused measurement is the observation itself, R = r0: W = 1 / r0, b = z / r0
+            information = 1.0 / cfg.r0 if seen else 0.0
+            out.noise[k, ref, j] = out.fused_noise[k, j] = cfg.r0 if seen else NAN
+            for a in range(3):
+                z = frames.positions[k, ref, j, a] if seen else NAN
+                out.fused_measurement[k, j, a] = z
+                weighted_sum[a] = z * information if seen else 0.0
+            correct(state, j, seen, due, information, weighted_sum, out, k, cfg)
+
+
+@njit(cache=True)
+def gated_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+    """``gated`` (Masse et al.): accept an observation when d2 = ||z - x-_pos||^2 /
+    (P-_pos + r0) <= gate (the 3-dof chi-square quantile of gate_probability), fuse the accepted
+    ones with the fixed noise r0. A joint observed in ``gated_reinit_frames`` consecutive frames
+    with nothing accepted, or due for (re)initialisation, restarts from all its observations."""
+    cfg = params[0]
+    n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
+    observed = np.empty(n_sensors, dtype=np.bool_)
+    inside = np.empty(n_sensors, dtype=np.bool_)
+    weighted_sum = np.zeros(3)
+    for k in range(frames.t_ns.shape[0]):
+        t_ns = frames.t_ns[k]
+        dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
+        out.t_ns[k], out.dt_s[k] = t_ns, dt
+        no_scores(out, k, True)
+        for j in range(n_joints):
+            predict(state, j, dt, cfg)
+            fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
+            seen, any_inside = False, False
+            for s in range(n_sensors):
+                observed[s] = is_observation(frames, k, s, j)
+                seen = seen or observed[s]
+            due = sight(state, j, seen, fresh, t_ns)
+            # the gate: d2 against the prediction (none for a due joint)
+            innovation_variance = state.pp[j] + cfg.r0
+            for s in range(n_sensors):
+                d2 = NAN
+                if observed[s] and not due:
+                    d2 = mahalanobis_d2(
+                        frames.positions[k, s, j], state.position[j], innovation_variance
+                    )
+                out.d2[k, s, j] = d2
+                inside[s] = d2 <= cfg.gate
+                any_inside = any_inside or inside[s]
+            # the lost-track count: frames seen with nothing accepted, restart at the limit
+            if any_inside or due:
+                state.rejected[j] = 0
+            elif seen:
+                state.rejected[j] += 1
+            lost = state.rejected[j] >= cfg.gated_reinit_frames
+            if lost:
+                state.rejected[j] = 0
+            restarting = due or lost
+            out.reinitialised[k, j] = restarting
+            count = 0
+            weighted_sum[:] = 0.0
+            for s in range(n_sensors):
+                accepted = inside[s] or (observed[s] and restarting)
+                out.noise[k, s, j] = cfg.r0 if accepted else (math.inf if observed[s] else NAN)
+                if accepted:
+                    count += 1
+                    for a in range(3):
+                        weighted_sum[a] += frames.positions[k, s, j, a]
+            # fused with the fixed noise: W = count / r0, b = sum z / r0, z = b / W, R = r0 / count
+            information = count / cfg.r0
+            for a in range(3):
+                weighted_sum[a] /= cfg.r0
+                fused = weighted_sum[a] / information if count > 0 else NAN
+                out.fused_measurement[k, j, a] = fused
+            out.fused_noise[k, j] = cfg.r0 / count if count > 0 else NAN
+            correct(state, j, count > 0, restarting, information, weighted_sum, out, k, cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rauch-Tung-Striebel smoothing (docs/method.md "RTS smoothing").
+
+
+@njit(cache=True)
+def rts_smooth(history, constant_velocity: bool, q: float) -> None:  # noqa: ANN001
+    """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
+    velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:
+    with P-_{k+1} = F P_k F^T + Q over dt_{k+1} and C = P_k F^T (P-_{k+1})^-1,
+    x_k += C (xs_{k+1} - F x_k) and P_k += C (Ps_{k+1} - P-_{k+1}) C^T, for the joints whose
+    frame k has an estimate and whose frame k+1 did not restart (a restart breaks the chain)."""
+    n_frames, n_joints = history.pp.shape
+    for k in range(n_frames - 2, -1, -1):
+        dt = history.dt_s[k + 1]
+        for j in range(n_joints):
+            if history.restarted[k + 1, j] or not math.isfinite(history.pp[k, j]):
+                continue
+            if not constant_velocity:  # F = 1, Q = q dt: all scalars
+                p = history.pp[k, j]
+                ahead_variance = p + q * dt
+                gain = p / ahead_variance
+                for a in range(3):
+                    x = history.position[k, j, a]
+                    history.position[k, j, a] = x + gain * (history.position[k + 1, j, a] - x)
+                spread = history.pp[k + 1, j] - ahead_variance
+                history.pp[k, j] = p + gain * spread * gain
+                continue
+            pp, pv, vv = history.pp[k, j], history.pv[k, j], history.vv[k, j]
+            # P- = F P F^T + Q
+            m00 = pp + 2.0 * dt * pv + dt * dt * vv + q * dt**3 / 3
+            m01 = pv + dt * vv + q * dt * dt / 2
+            m11 = vv + q * dt
+            # C = P F^T (P-)^-1, with P F^T = [[pp + dt pv, pv], [pv + dt vv, vv]]
+            det = m00 * m11 - m01 * m01
+            a00, a01, a10, a11 = pp + dt * pv, pv, pv + dt * vv, vv
+            c00 = (a00 * m11 - a01 * m01) / det
+            c01 = (a01 * m00 - a00 * m01) / det
+            c10 = (a10 * m11 - a11 * m01) / det
+            c11 = (a11 * m00 - a10 * m01) / det
+            for a in range(3):
+                x, v = history.position[k, j, a], history.velocity[k, j, a]
+                ahead_p = history.position[k + 1, j, a] - (x + dt * v)
+                ahead_v = history.velocity[k + 1, j, a] - v
+                history.position[k, j, a] = x + c00 * ahead_p + c01 * ahead_v
+                history.velocity[k, j, a] = v + c10 * ahead_p + c11 * ahead_v
+            # P += C (Ps_{k+1} - P-) C^T
+            d00 = history.pp[k + 1, j] - m00
+            d01 = history.pv[k + 1, j] - m01
+            d11 = history.vv[k + 1, j] - m11
+            e00, e01 = c00 * d00 + c01 * d01, c00 * d01 + c01 * d11
+            e10, e11 = c10 * d00 + c11 * d01, c10 * d01 + c11 * d11
+            history.pp[k, j] = pp + e00 * c00 + e01 * c01
+            history.pv[k, j] = pv + e00 * c10 + e01 * c11
+            history.vv[k, j] = vv + e10 * c10 + e11 * c11
