@@ -1,6 +1,6 @@
 """The records the kernel reads and writes, by field name: a block of frames in (`FrameBlock`),
 every intermediate of it out (`BlockResult`), the filter state carried between blocks
-(`FilterState`), the rig (`Rig`) and the constants (`PARAMS`, built by `kernel_params`).
+(`FilterState`), the rig (`Rig`) and the constants (`KernelParams`, built by `kernel_params`).
 
 They are `typing.NamedTuple`s of numpy arrays because numba passes those to compiled code as
 they are, fields by name; the methods on them run in Python only.
@@ -314,40 +314,47 @@ class History(NamedTuple):
     """(K, J) bool: the joint's chain starts afresh at this frame."""
 
 
-PARAMS = np.dtype(
-    [
-        ("constant_velocity", np.bool_),
-        ("q_accel", np.float64),
-        ("q_position", np.float64),
-        ("theta_f", np.float64),
-        ("r0", np.float64),
-        ("l_min", np.float64),
-        ("likelihood_cap", np.float64),
-        ("discontinuity_gain", np.float64),
-        ("consensus_scoring", np.bool_),
-        ("inferred_gain", np.float64),
-        ("initial_position_variance", np.float64),
-        ("initial_velocity_variance", np.float64),
-        ("reinit_after_ns", np.int64),
-        ("nominal_dt_s", np.float64),
-        ("swap_correction", np.bool_),
-        ("adaptive_theta", np.bool_),
-        ("depth_noise_a", np.float64),
-        ("depth_noise_b", np.float64),
-        ("adaptive_theta_k", np.float64),
-        ("gate", np.float64),
-        ("gated_reinit_frames", np.int64),
-        ("confidence_weight_tracked", np.float64),
-        ("confidence_weight_inferred", np.float64),
-        ("reference", np.int64),
-        ("raw_weighting", np.int64),
-    ]
-)
-"""The constants the kernel reads, by name: `FusionConfig`'s, in fixed types, plus what is
-derived from them once (``likelihood_cap`` = -2 ln l_min, ``reinit_after_ns``, the ``gate``),
-the switches as they act (swap correction and adaptive theta only with a geometry), the
-reference sensor, and which raw baseline (``raw_weighting``: 0 centre, 1 average,
-2 confidence_average)."""
+class KernelParams(NamedTuple):
+    """The constants the kernel reads, by name: `FusionConfig`'s in fixed types (bool, float,
+    int), what is derived from them once, the switches as they act (swap correction and
+    adaptive theta only with a rig), and what picks a baseline. Built by `kernel_params`.
+
+    A NamedTuple of scalars, not a numpy record: numba keeps its fields in registers, while a
+    record is a pointer that the compiler must assume the output arrays may alias."""
+
+    constant_velocity: bool
+    """``motion_model == "constant_velocity"``; else the position model."""
+    q_accel: float
+    q_position: float
+    theta_f: float
+    r0: float
+    l_min: float
+    likelihood_cap: float
+    """-2 ln l_min: the largest d2 a swap score counts (the likelihood floor)."""
+    discontinuity_gain: float
+    consensus_scoring: bool
+    inferred_gain: float
+    initial_position_variance: float
+    initial_velocity_variance: float
+    reinit_after_ns: int
+    """``reinit_after_s`` in whole ns."""
+    nominal_dt_s: float
+    swap_correction: bool
+    """``swap_correction`` and the method has a rig."""
+    adaptive_theta: bool
+    """``adaptive_theta`` and the method has a rig."""
+    depth_noise_a: float
+    depth_noise_b: float
+    adaptive_theta_k: float
+    gate: float
+    """The ``gated`` baseline's d2 threshold (NaN for the other methods)."""
+    gated_reinit_frames: int
+    confidence_weight_tracked: float
+    confidence_weight_inferred: float
+    reference: int
+    """The sensor ``centre`` and ``centre_kf`` follow."""
+    raw_weighting: int
+    """Which raw baseline `fusion.kernel.raw_block` runs: 0 centre, 1 average, 2 confidence."""
 
 
 def kernel_params(
@@ -357,20 +364,33 @@ def kernel_params(
     gate: float = math.nan,
     reference: int = 0,
     raw_weighting: int = 0,
-) -> np.ndarray:
-    """The one-entry `PARAMS` record array of ``config`` for the kernel. ``geometry``: the
-    method has a rig, so its swap correction and adaptive theta act as configured."""
-    params = np.zeros(1, dtype=PARAMS)
-    record = params[0]
-    for name in PARAMS.names:
-        if hasattr(config, name):
-            record[name] = getattr(config, name)
-    record["constant_velocity"] = config.motion_model == "constant_velocity"
-    record["likelihood_cap"] = -2.0 * math.log(config.l_min)
-    record["reinit_after_ns"] = round(config.reinit_after_s * 1e9)
-    record["swap_correction"] = geometry and config.swap_correction
-    record["adaptive_theta"] = geometry and config.adaptive_theta
-    record["gate"] = gate
-    record["reference"] = reference
-    record["raw_weighting"] = raw_weighting
-    return params
+) -> KernelParams:
+    """The `KernelParams` of ``config``. ``geometry``: the method has a rig, so its swap
+    correction and adaptive theta act as configured."""
+    return KernelParams(
+        constant_velocity=config.motion_model == "constant_velocity",
+        q_accel=float(config.q_accel),
+        q_position=float(config.q_position),
+        theta_f=float(config.theta_f),
+        r0=float(config.r0),
+        l_min=float(config.l_min),
+        likelihood_cap=-2.0 * math.log(config.l_min),
+        discontinuity_gain=float(config.discontinuity_gain),
+        consensus_scoring=bool(config.consensus_scoring),
+        inferred_gain=float(config.inferred_gain),
+        initial_position_variance=float(config.initial_position_variance),
+        initial_velocity_variance=float(config.initial_velocity_variance),
+        reinit_after_ns=round(config.reinit_after_s * 1e9),
+        nominal_dt_s=float(config.nominal_dt_s),
+        swap_correction=geometry and config.swap_correction,
+        adaptive_theta=geometry and config.adaptive_theta,
+        depth_noise_a=float(config.depth_noise_a),
+        depth_noise_b=float(config.depth_noise_b),
+        adaptive_theta_k=float(config.adaptive_theta_k),
+        gate=float(gate),
+        gated_reinit_frames=int(config.gated_reinit_frames),
+        confidence_weight_tracked=float(config.confidence_weight_tracked),
+        confidence_weight_inferred=float(config.confidence_weight_inferred),
+        reference=int(reference),
+        raw_weighting=int(raw_weighting),
+    )

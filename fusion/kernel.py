@@ -9,8 +9,8 @@ Conventions. Every function takes arrays and scalars only (no Python objects), i
 float64 coordinates, int64 times in ns, uint8 tracking states, bool masks. The inputs come in
 `fusion.block.FrameBlock` records, the outputs go to a `fusion.block.BlockResult` (leading frame
 axis ``k``), the filter state lives in a `fusion.block.FilterState` the caller keeps between
-blocks, and the constants in a one-entry `fusion.block.PARAMS` record, ``cfg``: all four are
-read by field name. Per joint and axis the state is [p, v] (constant velocity) or p (position
+blocks, and the constants in a `fusion.block.KernelParams`, ``cfg``: all four are read by field
+name. Per joint and axis the state is [p, v] (constant velocity) or p (position
 model), and the three axes share one covariance, kept as its entries pp, pv, vv (pv = vv = 0
 with the position model), exactly (docs/method.md, "State model").
 
@@ -35,7 +35,7 @@ INFERRED = 1
 # Time: the measured interval, and which joints have a prediction worth scoring against.
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def measured_dt(clock: np.ndarray, t_ns: np.int64, nominal_dt_s: float) -> float:
     """dt = (t - t_prev) 1e-9 s, measured so a dropped frame widens it; the nominal interval on
     the first frame or when the timestamp does not advance. ``clock`` is [ticked, t_prev]."""
@@ -46,7 +46,7 @@ def measured_dt(clock: np.ndarray, t_ns: np.int64, nominal_dt_s: float) -> float
     return (t_ns - last) * 1e-9
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def is_fresh(last_seen_ns: np.int64, t_ns: np.int64, reinit_after_ns: np.int64) -> bool:
     """A joint observed within ``reinit_after_s`` has a prediction to score against; one never
     seen, or unseen longer, is due for (re)initialisation when observed."""
@@ -57,7 +57,7 @@ def is_fresh(last_seen_ns: np.int64, t_ns: np.int64, reinit_after_ns: np.int64) 
 # Kalman filter of one joint: predict, update with the fused measurement, restart, estimate.
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def predict(state, j: int, dt: float, cfg) -> None:  # noqa: ANN001
     """x- = F x, P- = F P F^T + Q over ``dt``.
 
@@ -76,7 +76,7 @@ def predict(state, j: int, dt: float, cfg) -> None:  # noqa: ANN001
         state.pp[j] += cfg.q_position * dt
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def update(state, j: int, information: float, weighted_sum: np.ndarray, cfg) -> None:  # noqa: ANN001
     """The Kalman update with the fused measurement z = b / W, R = 1 / W, written in W and b.
 
@@ -101,7 +101,7 @@ def update(state, j: int, information: float, weighted_sum: np.ndarray, cfg) -> 
         state.pp[j] = pp * scale
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def restart(state, j: int, position: np.ndarray, cfg) -> None:  # noqa: ANN001
     """(Re)initialise joint ``j`` at ``position``, at rest, with the initial variances."""
     for a in range(3):
@@ -112,21 +112,21 @@ def restart(state, j: int, position: np.ndarray, cfg) -> None:  # noqa: ANN001
     state.vv[j] = cfg.initial_velocity_variance if cfg.constant_velocity else 0.0
 
 
-@njit(cache=True)
-def publish_estimate(state, j: int, out, k: int, cfg) -> None:  # noqa: ANN001
-    """Write joint ``j``'s posterior into frame ``k`` of ``out``: NaN while the joint was never
+@njit(cache=True, _nrt=False)
+def publish_estimate(state, j: int, out, o: int, cfg) -> None:  # noqa: ANN001
+    """Write joint ``j``'s posterior into frame ``o`` of ``out``: NaN while the joint was never
     observed, and NaN for what the position model does not have (velocity, vv, pv)."""
     known = state.initialised[j]
     has_velocity = known and cfg.constant_velocity
     for a in range(3):
-        out.position[k, j, a] = state.position[j, a] if known else NAN
-        out.velocity[k, j, a] = state.velocity[j, a] if has_velocity else NAN
-    out.position_variance[k, j] = state.pp[j] if known else NAN
-    out.velocity_variance[k, j] = state.vv[j] if has_velocity else NAN
-    out.position_velocity_covariance[k, j] = state.pv[j] if has_velocity else NAN
+        out.position[o, j, a] = state.position[j, a] if known else NAN
+        out.velocity[o, j, a] = state.velocity[j, a] if has_velocity else NAN
+    out.position_variance[o, j] = state.pp[j] if known else NAN
+    out.velocity_variance[o, j] = state.vv[j] if has_velocity else NAN
+    out.position_velocity_covariance[o, j] = state.pv[j] if has_velocity else NAN
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def sight(state, j: int, seen: bool, fresh: bool, t_ns: np.int64) -> bool:  # noqa: ANN001
     """Record whether joint ``j`` is ``seen`` at ``t_ns``; return whether it is due for
     (re)initialisation: seen now and not ``fresh``."""
@@ -140,7 +140,7 @@ def sight(state, j: int, seen: bool, fresh: bool, t_ns: np.int64) -> bool:  # no
 # The observation: which entries are observations, and distances.
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def is_observation(frames, k: int, s: int, j: int) -> bool:  # noqa: ANN001
     """An entry is an observation when valid, tracked at all (state not 0) and finite."""
     if not frames.valid[k, s, j] or frames.tracking_state[k, s, j] == 0:
@@ -149,7 +149,7 @@ def is_observation(frames, k: int, s: int, j: int) -> bool:  # noqa: ANN001
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def squared_distance(a: np.ndarray, b: np.ndarray) -> float:
     """||a - b||^2 of two 3-vectors."""
     x, y, z = a[0] - b[0], a[1] - b[1], a[2] - b[2]
@@ -160,33 +160,33 @@ def squared_distance(a: np.ndarray, b: np.ndarray) -> float:
 # The noise rules (docs/method.md "Likelihood noise", "Motion vote", ...).
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def mahalanobis_d2(z: np.ndarray, centre: np.ndarray, innovation_variance: float) -> float:
     """d2 = ||z - c||^2 / (P-_pos + r0): the squared Mahalanobis distance under the isotropic
     innovation covariance S = (P-_pos + r0) I3."""
     return squared_distance(z, centre) / innovation_variance
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def likelihood(d2: float) -> float:
     """The normalised likelihood l = exp(-d2 / 2), in (0, 1]."""
     return math.exp(-0.5 * d2)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def likelihood_noise(d2: float, cfg) -> float:  # noqa: ANN001
     """r = r0 / max(l, l_min): the less likely the observation, the noisier."""
     return cfg.r0 / max(likelihood(d2), cfg.l_min)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def motion_vote(moved2: float, theta: float) -> int:
     """+1 moved when the observation is farther than theta from the previous estimate (its
     squared distance ``moved2`` above theta^2), else -1 still."""
     return 1 if moved2 > theta * theta else -1
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def vote_threshold(z: np.ndarray, s: int, rig, cfg) -> float:  # noqa: ANN001
     """theta_f, or with adaptive theta max(theta_f, k sigma(z)), sigma(z) = a + b z^2 the depth
     noise at the observation's depth z along sensor ``s``'s axis."""
@@ -199,14 +199,14 @@ def vote_threshold(z: np.ndarray, s: int, rig, cfg) -> float:  # noqa: ANN001
     return max(cfg.theta_f, cfg.adaptive_theta_k * sigma)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def discontinuity_noise(worst: float, cfg) -> float:  # noqa: ANN001
     """A discontinuous observation (moved in a slow joint, still in a fast one) takes the
     joint's largest likelihood noise times ``discontinuity_gain``."""
     return worst * cfg.discontinuity_gain
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def inferred_noise(noise: float, tracking_state: int, cfg) -> float:  # noqa: ANN001
     """An inferred observation's final noise is multiplied by ``inferred_gain``."""
     return noise * cfg.inferred_gain if tracking_state == INFERRED else noise
@@ -216,28 +216,38 @@ def inferred_noise(noise: float, tracking_state: int, cfg) -> float:  # noqa: AN
 # Swap correction (docs/method.md "Swap correction").
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def facing_away(predicted: np.ndarray, torso: np.ndarray, sensor: np.ndarray) -> bool:
-    """The predicted torso faces away from ``sensor``: with left = (ls - rs + lh - rh) / 2 and
-    up = (ls + rs - lh - rh) / 2, the facing is left x up (right-handed), and the direction
-    from the torso centre to the sensor has a negative component along it."""
+    """The predicted torso faces away from ``sensor``: with left = ls - rs + lh - rh and
+    up = ls + rs - lh - rh (twice the mean shoulder-and-hip line and the hips-to-shoulders
+    line), the facing is left x up (right-handed), and the direction from the torso centre
+    c = (ls + rs + lh + rh) / 4 to the sensor has a negative component along it."""
     ls, rs, lh, rh = (
         predicted[torso[0]],
         predicted[torso[1]],
         predicted[torso[2]],
         predicted[torso[3]],
     )
-    left = (ls - rs + lh - rh) / 2.0
-    up = (ls + rs - lh - rh) / 2.0
-    centre = (ls + rs + lh + rh) / 4.0
-    normal_x = left[1] * up[2] - left[2] * up[1]
-    normal_y = left[2] * up[0] - left[0] * up[2]
-    normal_z = left[0] * up[1] - left[1] * up[0]
-    to_x, to_y, to_z = sensor[0] - centre[0], sensor[1] - centre[1], sensor[2] - centre[2]
+    left_x, left_y, left_z = (
+        ls[0] - rs[0] + lh[0] - rh[0],
+        ls[1] - rs[1] + lh[1] - rh[1],
+        ls[2] - rs[2] + lh[2] - rh[2],
+    )
+    up_x, up_y, up_z = (
+        ls[0] + rs[0] - lh[0] - rh[0],
+        ls[1] + rs[1] - lh[1] - rh[1],
+        ls[2] + rs[2] - lh[2] - rh[2],
+    )
+    to_x = sensor[0] - (ls[0] + rs[0] + lh[0] + rh[0]) / 4
+    to_y = sensor[1] - (ls[1] + rs[1] + lh[1] + rh[1]) / 4
+    to_z = sensor[2] - (ls[2] + rs[2] + lh[2] + rh[2]) / 4
+    normal_x = left_y * up_z - left_z * up_y
+    normal_y = left_z * up_x - left_x * up_z
+    normal_z = left_x * up_y - left_y * up_x
     return normal_x * to_x + normal_y * to_y + normal_z * to_z < 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def swap_decision(
     frames,  # noqa: ANN001
     k: int,
@@ -277,15 +287,15 @@ def swap_decision(
 
 
 @njit(cache=True)
-def fusion_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+def fusion_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
     """The proposed method (``default``, ``paper`` and every mix of switches) over the frames of
     ``frames``, carrying ``state`` from frame to frame and writing every intermediate of frame
-    k into ``out[...][k]``. ``params`` is a one-entry `fusion.block.PARAMS` record array."""
-    cfg = params[0]
+    k into ``out[...][first + k]``; ``cfg`` is the method's `fusion.block.KernelParams`. Every
+    block kernel below has this signature."""
     n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
     scratch = frame_scratch(n_sensors, n_joints)
     for k in range(frames.t_ns.shape[0]):
-        fusion_frame(frames, k, cfg, rig, state, out, scratch)
+        fusion_frame(frames, k, first + k, cfg, rig, state, out, scratch)
 
 
 @njit(cache=True)
@@ -307,8 +317,8 @@ def frame_scratch(n_sensors: int, n_joints: int):  # noqa: ANN201
     )
 
 
-@njit(cache=True)
-def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa: ANN001
+@njit(cache=True, _nrt=False)
+def fusion_frame(frames, k: int, o: int, cfg, rig, state, out, scratch) -> None:  # noqa: ANN001
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
     previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum = scratch
@@ -317,7 +327,7 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
 
     # 1. Predict every joint over the measured dt, keeping the previous posterior for the vote.
     dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
-    out.t_ns[k], out.dt_s[k] = t_ns, dt
+    out.t_ns[o], out.dt_s[o] = t_ns, dt
     for j in range(n_joints):
         for a in range(3):
             previous[j, a] = state.position[j, a]
@@ -332,7 +342,7 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
         swapped = cfg.swap_correction and swap_decision(
             frames, k, s, reported, fresh, state, rig, cfg
         )
-        out.swapped[k, s] = swapped
+        out.swapped[o, s] = swapped
         for j in range(n_joints):
             source = rig.mirror[j] if swapped else j
             observed[s, j] = reported[s, source]
@@ -345,7 +355,7 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
         for s in range(n_sensors):
             seen = seen or observed[s, j]
         due = sight(state, j, seen, fresh[j], t_ns)
-        out.reinitialised[k, j] = due
+        out.reinitialised[o, j] = due
         predicted = state.position[j]
         innovation_variance = state.pp[j] + cfg.r0
 
@@ -355,30 +365,30 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
         for s in range(n_sensors):
             moved[s, j] = False
             if not observed[s, j]:
-                out.d2[k, s, j] = out.likelihood[k, s, j] = NAN
-                out.likelihood_noise[k, s, j] = out.theta[k, s, j] = NAN
-                out.vote[k, s, j] = 0
+                out.d2[o, s, j] = out.likelihood[o, s, j] = NAN
+                out.likelihood_noise[o, s, j] = out.theta[o, s, j] = NAN
+                out.vote[o, s, j] = 0
                 continue
             if due:  # no prediction to score against: noise r0, no vote
-                out.d2[k, s, j] = out.likelihood[k, s, j] = out.theta[k, s, j] = NAN
-                out.likelihood_noise[k, s, j] = cfg.r0
-                out.vote[k, s, j] = 0
+                out.d2[o, s, j] = out.likelihood[o, s, j] = out.theta[o, s, j] = NAN
+                out.likelihood_noise[o, s, j] = cfg.r0
+                out.vote[o, s, j] = 0
             else:
                 d2 = mahalanobis_d2(z[s, j], predicted, innovation_variance)
-                out.d2[k, s, j] = d2
-                out.likelihood[k, s, j] = likelihood(d2)
-                out.likelihood_noise[k, s, j] = likelihood_noise(d2, cfg)
+                out.d2[o, s, j] = d2
+                out.likelihood[o, s, j] = likelihood(d2)
+                out.likelihood_noise[o, s, j] = likelihood_noise(d2, cfg)
                 theta = vote_threshold(z[s, j], s, rig, cfg)
                 vote = motion_vote(squared_distance(z[s, j], previous[j]), theta)
-                out.theta[k, s, j] = theta
-                out.vote[k, s, j] = vote
+                out.theta[o, s, j] = theta
+                out.vote[o, s, j] = vote
                 moved[s, j] = vote == 1
                 votes += vote
-            worst = max(worst, out.likelihood_noise[k, s, j])
+            worst = max(worst, out.likelihood_noise[o, s, j])
 
         # 5. Fast joint: its moved votes are more than half, i.e. they outnumber the still ones.
         fast = votes > 0
-        out.fast[k, j] = fast
+        out.fast[o, j] = fast
 
         # 6. Consensus of a fast joint: the mean of its agreeing (moved) observations.
         rescore = fast and cfg.consensus_scoring
@@ -398,7 +408,7 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
         weighted_sum[:] = 0.0
         for s in range(n_sensors):
             if not observed[s, j]:
-                out.noise[k, s, j] = NAN
+                out.noise[o, s, j] = NAN
                 continue
             if moved[s, j] != fast:
                 noise = discontinuity_noise(worst, cfg)
@@ -407,24 +417,24 @@ def fusion_frame(frames, k: int, cfg, rig, state, out, scratch) -> None:  # noqa
                     mahalanobis_d2(z[s, j], consensus, innovation_variance), cfg
                 )
             else:
-                noise = out.likelihood_noise[k, s, j]
+                noise = out.likelihood_noise[o, s, j]
             noise = inferred_noise(noise, tracking[s, j], cfg)
-            out.noise[k, s, j] = noise
+            out.noise[o, s, j] = noise
             weight = 1.0 / noise
             information += weight
             for a in range(3):
                 weighted_sum[a] += weight * z[s, j, a]
 
         fused_noise = 1.0 / information if seen else NAN
-        out.fused_noise[k, j] = fused_noise
+        out.fused_noise[o, j] = fused_noise
         for a in range(3):
-            out.fused_measurement[k, j, a] = weighted_sum[a] * fused_noise
+            out.fused_measurement[o, j, a] = weighted_sum[a] * fused_noise
 
         # 9. Update with the fused measurement; restart a due joint there.
-        correct(state, j, seen, due, information, weighted_sum, out, k, cfg)
+        correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def correct(
     state,  # noqa: ANN001
     j: int,
@@ -433,60 +443,61 @@ def correct(
     information: float,
     weighted_sum: np.ndarray,
     out,  # noqa: ANN001
-    k: int,
+    o: int,
     cfg,  # noqa: ANN001
 ) -> None:
-    """Joint ``j``'s correction with its fused measurement z (``out.fused_measurement[k, j]``,
+    """Joint ``j``'s correction with its fused measurement z (``out.fused_measurement[o, j]``,
     NaN when unseen), given as information W and weighted sum b: the innovation z - x-_pos (NaN
     without a measurement or on restart), the Kalman update, or the restart of a ``due`` joint
-    at z, and the posterior into frame ``k`` of ``out``."""
-    fused = out.fused_measurement[k, j]
+    at z, and the posterior into frame ``o`` of ``out``."""
+    fused = out.fused_measurement[o, j]
     for a in range(3):
-        out.innovation[k, j, a] = NAN if due else fused[a] - state.position[j, a]
+        out.innovation[o, j, a] = NAN if due else fused[a] - state.position[j, a]
     if due:
         restart(state, j, fused, cfg)
     elif seen:
         update(state, j, information, weighted_sum, cfg)
-    publish_estimate(state, j, out, k, cfg)
+    publish_estimate(state, j, out, o, cfg)
 
 
 # ---------------------------------------------------------------------------------------------
 # Baselines (docs/method.md "Baselines").
 
 
-@njit(cache=True)
-def no_scores(out, k: int, with_d2: bool) -> None:  # noqa: ANN001
+@njit(cache=True, _nrt=False)
+def no_scores(out, o: int, with_d2: bool) -> None:  # noqa: ANN001
     """The intermediates a baseline does not compute: NaN scores (and d2 unless ``with_d2``),
     no votes, not fast, not swapped."""
     n_sensors, n_joints = out.vote.shape[1], out.vote.shape[2]
     for s in range(n_sensors):
-        out.swapped[k, s] = False
+        out.swapped[o, s] = False
         for j in range(n_joints):
             if not with_d2:
-                out.d2[k, s, j] = NAN
-            out.likelihood[k, s, j] = out.likelihood_noise[k, s, j] = NAN
-            out.theta[k, s, j] = out.noise[k, s, j] = NAN
-            out.vote[k, s, j] = 0
+                out.d2[o, s, j] = NAN
+            out.likelihood[o, s, j] = out.likelihood_noise[o, s, j] = NAN
+            out.theta[o, s, j] = out.noise[o, s, j] = NAN
+            out.vote[o, s, j] = 0
     for j in range(n_joints):
-        out.fast[k, j] = False
+        out.fast[o, j] = False
 
 
 @njit(cache=True)
-def raw_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+def raw_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
     """``centre``, ``average`` and ``confidence_average``: each frame's observations combined
     into the estimate without a filter. Joint j's estimate is sum w_i z_i / sum w_i over its
     observations, NaN where no weight: ``centre`` w = 1 for the reference sensor only,
     ``average`` w = 1, ``confidence_average`` w = confidence_weight_tracked or, inferred,
     confidence_weight_inferred. ``cfg.raw_weighting`` picks: 0 centre, 1 average, 2 confidence."""
-    cfg = params[0]
     n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
+    mean = np.empty(3)
     for k in range(frames.t_ns.shape[0]):
-        out.t_ns[k] = frames.t_ns[k]
-        out.dt_s[k] = measured_dt(state.clock, frames.t_ns[k], cfg.nominal_dt_s)
-        no_scores(out, k, False)
+        o = first + k
+        out.t_ns[o] = frames.t_ns[k]
+        out.dt_s[o] = measured_dt(state.clock, frames.t_ns[k], cfg.nominal_dt_s)
+        no_scores(out, o, False)
         for j in range(n_joints):
             total = 0.0
-            mean = np.zeros(3)
+            mean[:] = 0.0
             for s in range(n_sensors):
                 if not is_observation(frames, k, s, j):
                     continue
@@ -503,58 +514,58 @@ def raw_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
                     mean[a] += weight * frames.positions[k, s, j, a]
             for a in range(3):
                 value = mean[a] / total if total > 0.0 else NAN
-                out.position[k, j, a] = out.fused_measurement[k, j, a] = value
-                out.innovation[k, j, a] = out.velocity[k, j, a] = NAN
-            out.fused_noise[k, j] = out.position_variance[k, j] = NAN
-            out.velocity_variance[k, j] = out.position_velocity_covariance[k, j] = NAN
-            out.reinitialised[k, j] = False
+                out.position[o, j, a] = out.fused_measurement[o, j, a] = value
+                out.innovation[o, j, a] = out.velocity[o, j, a] = NAN
+            out.fused_noise[o, j] = out.position_variance[o, j] = NAN
+            out.velocity_variance[o, j] = out.position_velocity_covariance[o, j] = NAN
+            out.reinitialised[o, j] = False
 
 
 @njit(cache=True)
-def centre_kf_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+def centre_kf_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
     """``centre_kf``: the reference sensor alone through the fusion step's Kalman filter, with
     the fixed noise r0 for every observation (no likelihood, no votes, no inferred gain)."""
-    cfg = params[0]
     n_joints = frames.valid.shape[2]
     ref = cfg.reference
     weighted_sum = np.zeros(3)
     for k in range(frames.t_ns.shape[0]):
+        o = first + k
         t_ns = frames.t_ns[k]
         dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
-        out.t_ns[k], out.dt_s[k] = t_ns, dt
-        no_scores(out, k, False)
+        out.t_ns[o], out.dt_s[o] = t_ns, dt
+        no_scores(out, o, False)
         for j in range(n_joints):
             predict(state, j, dt, cfg)
             fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
             seen = is_observation(frames, k, ref, j)
             due = sight(state, j, seen, fresh, t_ns)
-            out.reinitialised[k, j] = due
+            out.reinitialised[o, j] = due
             # the fused measurement is the observation itself, R = r0: W = 1 / r0, b = z / r0
             information = 1.0 / cfg.r0 if seen else 0.0
-            out.noise[k, ref, j] = out.fused_noise[k, j] = cfg.r0 if seen else NAN
+            out.noise[o, ref, j] = out.fused_noise[o, j] = cfg.r0 if seen else NAN
             for a in range(3):
                 z = frames.positions[k, ref, j, a] if seen else NAN
-                out.fused_measurement[k, j, a] = z
+                out.fused_measurement[o, j, a] = z
                 weighted_sum[a] = z * information if seen else 0.0
-            correct(state, j, seen, due, information, weighted_sum, out, k, cfg)
+            correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
 
 
 @njit(cache=True)
-def gated_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
+def gated_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
     """``gated`` (Masse et al.): accept an observation when d2 = ||z - x-_pos||^2 /
     (P-_pos + r0) <= gate (the 3-dof chi-square quantile of gate_probability), fuse the accepted
     ones with the fixed noise r0. A joint observed in ``gated_reinit_frames`` consecutive frames
     with nothing accepted, or due for (re)initialisation, restarts from all its observations."""
-    cfg = params[0]
     n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
     observed = np.empty(n_sensors, dtype=np.bool_)
     inside = np.empty(n_sensors, dtype=np.bool_)
     weighted_sum = np.zeros(3)
     for k in range(frames.t_ns.shape[0]):
+        o = first + k
         t_ns = frames.t_ns[k]
         dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
-        out.t_ns[k], out.dt_s[k] = t_ns, dt
-        no_scores(out, k, True)
+        out.t_ns[o], out.dt_s[o] = t_ns, dt
+        no_scores(out, o, True)
         for j in range(n_joints):
             predict(state, j, dt, cfg)
             fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
@@ -571,7 +582,7 @@ def gated_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
                     d2 = mahalanobis_d2(
                         frames.positions[k, s, j], state.position[j], innovation_variance
                     )
-                out.d2[k, s, j] = d2
+                out.d2[o, s, j] = d2
                 inside[s] = d2 <= cfg.gate
                 any_inside = any_inside or inside[s]
             # the lost-track count: frames seen with nothing accepted, restart at the limit
@@ -583,12 +594,12 @@ def gated_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
             if lost:
                 state.rejected[j] = 0
             restarting = due or lost
-            out.reinitialised[k, j] = restarting
+            out.reinitialised[o, j] = restarting
             count = 0
             weighted_sum[:] = 0.0
             for s in range(n_sensors):
                 accepted = inside[s] or (observed[s] and restarting)
-                out.noise[k, s, j] = cfg.r0 if accepted else (math.inf if observed[s] else NAN)
+                out.noise[o, s, j] = cfg.r0 if accepted else (math.inf if observed[s] else NAN)
                 if accepted:
                     count += 1
                     for a in range(3):
@@ -598,9 +609,9 @@ def gated_block(frames, params, rig, state, out) -> None:  # noqa: ANN001
             for a in range(3):
                 weighted_sum[a] /= cfg.r0
                 fused = weighted_sum[a] / information if count > 0 else NAN
-                out.fused_measurement[k, j, a] = fused
-            out.fused_noise[k, j] = cfg.r0 / count if count > 0 else NAN
-            correct(state, j, count > 0, restarting, information, weighted_sum, out, k, cfg)
+                out.fused_measurement[o, j, a] = fused
+            out.fused_noise[o, j] = cfg.r0 / count if count > 0 else NAN
+            correct(state, j, count > 0, restarting, information, weighted_sum, out, o, cfg)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,13 +7,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-from fusion.block import BlockResult, FilterState, FrameBlock, Rig, checked_block
+from fusion.block import BlockResult, FilterState, FrameBlock, KernelParams, Rig, checked_block
 from fusion.config import FusionConfig
 from fusion.frames import FrameGroup, check_group
 from fusion.result import StepResult
 
-Kernel = Callable[[FrameBlock, np.ndarray, Rig, FilterState, BlockResult], None]
-"""A block kernel of `fusion.kernel`: frames, params, rig and state in, ``out`` filled."""
+Kernel = Callable[[FrameBlock, KernelParams, Rig, FilterState, BlockResult, int], None]
+"""A block kernel of `fusion.kernel`: frames, params, rig and state in, ``out`` filled from
+index ``first`` on."""
+
+STEP_POOL_FRAMES = 32
+"""Frames of output `step` allocates at once and hands out one by one: allocating 19 arrays
+costs more than fusing a frame, so `step` fills row i of a 32-frame `BlockResult` and returns
+views of it. Each result owns its row alone (no row is ever written twice); a result kept
+keeps its pool (about 0.3 MB for 5 sensors x 25 joints) alive."""
 
 
 class KernelMethod:
@@ -30,7 +37,7 @@ class KernelMethod:
         n_sensors: int,
         n_joints: int,
         kernel: Kernel,
-        params: np.ndarray,
+        params: KernelParams,
         rig: Rig,
     ) -> None:
         self.config = config
@@ -38,18 +45,27 @@ class KernelMethod:
         self.state = FilterState.start(config, n_joints)
         """The filter state, carried between frames and blocks (the posterior between them)."""
         self._kernel, self._params, self._rig = kernel, params, rig
+        self._pool = BlockResult.empty(0, n_sensors, n_joints)
+        self._pool_used = 0
 
     def step(self, group: FrameGroup) -> StepResult:
-        """Fuse one frame group and advance the state to its time."""
+        """Fuse one frame group and advance the state to its time. The result's arrays are
+        its own (see `STEP_POOL_FRAMES`)."""
         check_group(group, self.n_sensors, self.n_joints)
-        return self.run_block(FrameBlock.from_group(group)).frame(0)
+        block = checked_block(FrameBlock.from_group(group), self.n_sensors, self.n_joints)
+        if self._pool_used == self._pool.n_frames:
+            self._pool = BlockResult.empty(STEP_POOL_FRAMES, self.n_sensors, self.n_joints)
+            self._pool_used = 0
+        row, self._pool_used = self._pool_used, self._pool_used + 1
+        self._kernel(block, self._params, self._rig, self.state, self._pool, row)
+        return self._pool.frame(row)
 
     def run_block(self, block: FrameBlock) -> BlockResult:
         """Fuse the frames of ``block`` in order, advancing the state to its last frame; every
         intermediate of every frame, in fresh arrays."""
         block = checked_block(block, self.n_sensors, self.n_joints)
         out = BlockResult.empty(block.n_frames, self.n_sensors, self.n_joints)
-        self._kernel(block, self._params, self._rig, self.state, out)
+        self._kernel(block, self._params, self._rig, self.state, out, 0)
         return out
 
     def covariances(self) -> np.ndarray:
