@@ -22,9 +22,27 @@ discontinuity, consensus, inferred gain, fuse, update, swap correction, adaptive
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 from numba import njit
+
+if TYPE_CHECKING:
+    from fusion.block import BlockResult, FilterState, FrameBlock, History, KernelParams, Rig
+
+_Function = TypeVar("_Function", bound=Callable[..., object])
+_WITHOUT_REFCOUNTS: dict[str, Any] = {"_nrt": False}
+
+
+def equation(function: _Function) -> _Function:
+    """``numba.njit(cache=True)`` for the functions below the block kernels: nopython mode,
+    machine code cached on disk, and no reference counting (numba's ``_nrt=False``). These
+    functions neither allocate nor return arrays, so the arrays they are handed stay owned by
+    the caller; without it, each call would pay two atomic operations per array argument, more
+    than the arithmetic of most of them."""
+    return cast(_Function, njit(cache=True, **_WITHOUT_REFCOUNTS)(function))
+
 
 NAN = math.nan
 INFERRED = 1
@@ -35,19 +53,19 @@ INFERRED = 1
 # Time: the measured interval, and which joints have a prediction worth scoring against.
 
 
-@njit(cache=True, _nrt=False)
-def measured_dt(clock: np.ndarray, t_ns: np.int64, nominal_dt_s: float) -> float:
+@equation
+def measured_dt(clock: np.ndarray, t_ns: int, nominal_dt_s: float) -> float:
     """dt = (t - t_prev) 1e-9 s, measured so a dropped frame widens it; the nominal interval on
     the first frame or when the timestamp does not advance. ``clock`` is [ticked, t_prev]."""
     started, last = clock[0], clock[1]
     clock[0], clock[1] = 1, t_ns
     if started == 0 or t_ns <= last:
         return nominal_dt_s
-    return (t_ns - last) * 1e-9
+    return float((t_ns - last) * 1e-9)
 
 
-@njit(cache=True, _nrt=False)
-def is_fresh(last_seen_ns: np.int64, t_ns: np.int64, reinit_after_ns: np.int64) -> bool:
+@equation
+def is_fresh(last_seen_ns: int, t_ns: int, reinit_after_ns: int) -> bool:
     """A joint observed within ``reinit_after_s`` has a prediction to score against; one never
     seen, or unseen longer, is due for (re)initialisation when observed."""
     return last_seen_ns >= t_ns - reinit_after_ns
@@ -57,8 +75,8 @@ def is_fresh(last_seen_ns: np.int64, t_ns: np.int64, reinit_after_ns: np.int64) 
 # Kalman filter of one joint: predict, update with the fused measurement, restart, estimate.
 
 
-@njit(cache=True, _nrt=False)
-def predict(state, j: int, dt: float, cfg) -> None:  # noqa: ANN001
+@equation
+def predict(state: FilterState, j: int, dt: float, cfg: KernelParams) -> None:
     """x- = F x, P- = F P F^T + Q over ``dt``.
 
     Constant velocity, per axis F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]:
@@ -76,8 +94,10 @@ def predict(state, j: int, dt: float, cfg) -> None:  # noqa: ANN001
         state.pp[j] += cfg.q_position * dt
 
 
-@njit(cache=True, _nrt=False)
-def update(state, j: int, information: float, weighted_sum: np.ndarray, cfg) -> None:  # noqa: ANN001
+@equation
+def update(
+    state: FilterState, j: int, information: float, weighted_sum: np.ndarray, cfg: KernelParams
+) -> None:
     """The Kalman update with the fused measurement z = b / W, R = 1 / W, written in W and b.
 
     Constant velocity: K = [pp, pv] / (pp + R) = [pp, pv] W / (1 + pp W), x += K (z - p) =
@@ -101,8 +121,8 @@ def update(state, j: int, information: float, weighted_sum: np.ndarray, cfg) -> 
         state.pp[j] = pp * scale
 
 
-@njit(cache=True, _nrt=False)
-def restart(state, j: int, position: np.ndarray, cfg) -> None:  # noqa: ANN001
+@equation
+def restart(state: FilterState, j: int, position: np.ndarray, cfg: KernelParams) -> None:
     """(Re)initialise joint ``j`` at ``position``, at rest, with the initial variances."""
     for a in range(3):
         state.position[j, a] = position[a]
@@ -112,8 +132,10 @@ def restart(state, j: int, position: np.ndarray, cfg) -> None:  # noqa: ANN001
     state.vv[j] = cfg.initial_velocity_variance if cfg.constant_velocity else 0.0
 
 
-@njit(cache=True, _nrt=False)
-def publish_estimate(state, j: int, out, o: int, cfg) -> None:  # noqa: ANN001
+@equation
+def publish_estimate(
+    state: FilterState, j: int, out: BlockResult, o: int, cfg: KernelParams
+) -> None:
     """Write joint ``j``'s posterior into frame ``o`` of ``out``: NaN while the joint was never
     observed, and NaN for what the position model does not have (velocity, vv, pv)."""
     known = state.initialised[j]
@@ -126,8 +148,8 @@ def publish_estimate(state, j: int, out, o: int, cfg) -> None:  # noqa: ANN001
     out.position_velocity_covariance[o, j] = state.pv[j] if has_velocity else NAN
 
 
-@njit(cache=True, _nrt=False)
-def sight(state, j: int, seen: bool, fresh: bool, t_ns: np.int64) -> bool:  # noqa: ANN001
+@equation
+def sight(state: FilterState, j: int, seen: bool, fresh: bool, t_ns: int) -> bool:
     """Record whether joint ``j`` is ``seen`` at ``t_ns``; return whether it is due for
     (re)initialisation: seen now and not ``fresh``."""
     if seen:
@@ -140,8 +162,8 @@ def sight(state, j: int, seen: bool, fresh: bool, t_ns: np.int64) -> bool:  # no
 # The observation: which entries are observations, and distances.
 
 
-@njit(cache=True, _nrt=False)
-def is_observation(frames, k: int, s: int, j: int) -> bool:  # noqa: ANN001
+@equation
+def is_observation(frames: FrameBlock, k: int, s: int, j: int) -> bool:
     """An entry is an observation when valid, tracked at all (state not 0) and finite."""
     if not frames.valid[k, s, j] or frames.tracking_state[k, s, j] == 0:
         return False
@@ -149,45 +171,45 @@ def is_observation(frames, k: int, s: int, j: int) -> bool:  # noqa: ANN001
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def squared_distance(a: np.ndarray, b: np.ndarray) -> float:
     """||a - b||^2 of two 3-vectors."""
     x, y, z = a[0] - b[0], a[1] - b[1], a[2] - b[2]
-    return x * x + y * y + z * z
+    return float(x * x + y * y + z * z)
 
 
 # ---------------------------------------------------------------------------------------------
 # The noise rules (docs/method.md "Likelihood noise", "Motion vote", ...).
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def mahalanobis_d2(z: np.ndarray, centre: np.ndarray, innovation_variance: float) -> float:
     """d2 = ||z - c||^2 / (P-_pos + r0): the squared Mahalanobis distance under the isotropic
     innovation covariance S = (P-_pos + r0) I3."""
     return squared_distance(z, centre) / innovation_variance
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def likelihood(d2: float) -> float:
     """The normalised likelihood l = exp(-d2 / 2), in (0, 1]."""
     return math.exp(-0.5 * d2)
 
 
-@njit(cache=True, _nrt=False)
-def likelihood_noise(d2: float, cfg) -> float:  # noqa: ANN001
+@equation
+def likelihood_noise(d2: float, cfg: KernelParams) -> float:
     """r = r0 / max(l, l_min): the less likely the observation, the noisier."""
     return cfg.r0 / max(likelihood(d2), cfg.l_min)
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def motion_vote(moved2: float, theta: float) -> int:
     """+1 moved when the observation is farther than theta from the previous estimate (its
     squared distance ``moved2`` above theta^2), else -1 still."""
     return 1 if moved2 > theta * theta else -1
 
 
-@njit(cache=True, _nrt=False)
-def vote_threshold(z: np.ndarray, s: int, rig, cfg) -> float:  # noqa: ANN001
+@equation
+def vote_threshold(z: np.ndarray, s: int, rig: Rig, cfg: KernelParams) -> float:
     """theta_f, or with adaptive theta max(theta_f, k sigma(z)), sigma(z) = a + b z^2 the depth
     noise at the observation's depth z along sensor ``s``'s axis."""
     if not cfg.adaptive_theta:
@@ -199,15 +221,15 @@ def vote_threshold(z: np.ndarray, s: int, rig, cfg) -> float:  # noqa: ANN001
     return max(cfg.theta_f, cfg.adaptive_theta_k * sigma)
 
 
-@njit(cache=True, _nrt=False)
-def discontinuity_noise(worst: float, cfg) -> float:  # noqa: ANN001
+@equation
+def discontinuity_noise(worst: float, cfg: KernelParams) -> float:
     """A discontinuous observation (moved in a slow joint, still in a fast one) takes the
     joint's largest likelihood noise times ``discontinuity_gain``."""
     return worst * cfg.discontinuity_gain
 
 
-@njit(cache=True, _nrt=False)
-def inferred_noise(noise: float, tracking_state: int, cfg) -> float:  # noqa: ANN001
+@equation
+def inferred_noise(noise: float, tracking_state: int, cfg: KernelParams) -> float:
     """An inferred observation's final noise is multiplied by ``inferred_gain``."""
     return noise * cfg.inferred_gain if tracking_state == INFERRED else noise
 
@@ -216,7 +238,7 @@ def inferred_noise(noise: float, tracking_state: int, cfg) -> float:  # noqa: AN
 # Swap correction (docs/method.md "Swap correction").
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def facing_away(predicted: np.ndarray, torso: np.ndarray, sensor: np.ndarray) -> bool:
     """The predicted torso faces away from ``sensor``: with left = ls - rs + lh - rh and
     up = ls + rs - lh - rh (twice the mean shoulder-and-hip line and the hips-to-shoulders
@@ -244,19 +266,19 @@ def facing_away(predicted: np.ndarray, torso: np.ndarray, sensor: np.ndarray) ->
     normal_x = left_y * up_z - left_z * up_y
     normal_y = left_z * up_x - left_x * up_z
     normal_z = left_x * up_y - left_y * up_x
-    return normal_x * to_x + normal_y * to_y + normal_z * to_z < 0.0
+    return bool(normal_x * to_x + normal_y * to_y + normal_z * to_z < 0.0)
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def swap_decision(
-    frames,  # noqa: ANN001
+    frames: FrameBlock,
     k: int,
     s: int,
     observed: np.ndarray,
     fresh: np.ndarray,
-    state,  # noqa: ANN001
-    rig,  # noqa: ANN001
-    cfg,  # noqa: ANN001
+    state: FilterState,
+    rig: Rig,
+    cfg: KernelParams,
 ) -> bool:
     """Relabel sensor ``s``'s left/right joints: score each labelling of its paired
     observations by sum min(d2, -2 ln l_min) under the prediction (the negative log of the
@@ -287,7 +309,14 @@ def swap_decision(
 
 
 @njit(cache=True)
-def fusion_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
+def fusion_block(
+    frames: FrameBlock,
+    cfg: KernelParams,
+    rig: Rig,
+    state: FilterState,
+    out: BlockResult,
+    first: int,
+) -> None:
     """The proposed method (``default``, ``paper`` and every mix of switches) over the frames of
     ``frames``, carrying ``state`` from frame to frame and writing every intermediate of frame
     k into ``out[...][first + k]``; ``cfg`` is the method's `fusion.block.KernelParams`. Every
@@ -299,7 +328,7 @@ def fusion_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN
 
 
 @njit(cache=True)
-def frame_scratch(n_sensors: int, n_joints: int):  # noqa: ANN201
+def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
     relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,) and the
@@ -317,8 +346,17 @@ def frame_scratch(n_sensors: int, n_joints: int):  # noqa: ANN201
     )
 
 
-@njit(cache=True, _nrt=False)
-def fusion_frame(frames, k: int, o: int, cfg, rig, state, out, scratch) -> None:  # noqa: ANN001
+@equation
+def fusion_frame(
+    frames: FrameBlock,
+    k: int,
+    o: int,
+    cfg: KernelParams,
+    rig: Rig,
+    state: FilterState,
+    out: BlockResult,
+    scratch: tuple[np.ndarray, ...],
+) -> None:
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
     previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum = scratch
@@ -434,17 +472,17 @@ def fusion_frame(frames, k: int, o: int, cfg, rig, state, out, scratch) -> None:
         correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
 
 
-@njit(cache=True, _nrt=False)
+@equation
 def correct(
-    state,  # noqa: ANN001
+    state: FilterState,
     j: int,
     seen: bool,
     due: bool,
     information: float,
     weighted_sum: np.ndarray,
-    out,  # noqa: ANN001
+    out: BlockResult,
     o: int,
-    cfg,  # noqa: ANN001
+    cfg: KernelParams,
 ) -> None:
     """Joint ``j``'s correction with its fused measurement z (``out.fused_measurement[o, j]``,
     NaN when unseen), given as information W and weighted sum b: the innovation z - x-_pos (NaN
@@ -464,8 +502,8 @@ def correct(
 # Baselines (docs/method.md "Baselines").
 
 
-@njit(cache=True, _nrt=False)
-def no_scores(out, o: int, with_d2: bool) -> None:  # noqa: ANN001
+@equation
+def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
     """The intermediates a baseline does not compute: NaN scores (and d2 unless ``with_d2``),
     no votes, not fast, not swapped."""
     n_sensors, n_joints = out.vote.shape[1], out.vote.shape[2]
@@ -482,7 +520,14 @@ def no_scores(out, o: int, with_d2: bool) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def raw_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
+def raw_block(
+    frames: FrameBlock,
+    cfg: KernelParams,
+    rig: Rig,
+    state: FilterState,
+    out: BlockResult,
+    first: int,
+) -> None:
     """``centre``, ``average`` and ``confidence_average``: each frame's observations combined
     into the estimate without a filter. Joint j's estimate is sum w_i z_i / sum w_i over its
     observations, NaN where no weight: ``centre`` w = 1 for the reference sensor only,
@@ -522,7 +567,14 @@ def raw_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def centre_kf_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
+def centre_kf_block(
+    frames: FrameBlock,
+    cfg: KernelParams,
+    rig: Rig,
+    state: FilterState,
+    out: BlockResult,
+    first: int,
+) -> None:
     """``centre_kf``: the reference sensor alone through the fusion step's Kalman filter, with
     the fixed noise r0 for every observation (no likelihood, no votes, no inferred gain)."""
     n_joints = frames.valid.shape[2]
@@ -551,7 +603,14 @@ def centre_kf_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: 
 
 
 @njit(cache=True)
-def gated_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN001
+def gated_block(
+    frames: FrameBlock,
+    cfg: KernelParams,
+    rig: Rig,
+    state: FilterState,
+    out: BlockResult,
+    first: int,
+) -> None:
     """``gated`` (Masse et al.): accept an observation when d2 = ||z - x-_pos||^2 /
     (P-_pos + r0) <= gate (the 3-dof chi-square quantile of gate_probability), fuse the accepted
     ones with the fixed noise r0. A joint observed in ``gated_reinit_frames`` consecutive frames
@@ -619,7 +678,7 @@ def gated_block(frames, cfg, rig, state, out, first: int) -> None:  # noqa: ANN0
 
 
 @njit(cache=True)
-def rts_smooth(history, constant_velocity: bool, q: float) -> None:  # noqa: ANN001
+def rts_smooth(history: History, constant_velocity: bool, q: float) -> None:
     """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
     velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:
     with P-_{k+1} = F P_k F^T + Q over dt_{k+1} and C = P_k F^T (P-_{k+1})^-1,

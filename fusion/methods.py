@@ -46,14 +46,16 @@ class SmoothingMethod(FusionMethod, Protocol):
         ...
 
 
-def _fusion_step(preset: str, **switches: bool) -> _Builder:
-    """A builder of the fusion step with ``preset``'s switches, then ``switches``, over the
-    config."""
+def _fusion_step(preset: str, *, swaps: bool = True) -> _Builder:
+    """A builder of the fusion step with ``preset``'s switches over the config, and without
+    swap correction and adaptive theta unless ``swaps``."""
 
     def build(
         config: FusionConfig, s: int, j: int, _: int, geometry: SensorGeometry | None
     ) -> FusionStep:
-        tuned = dataclasses.replace(config.with_preset(preset), **switches)
+        tuned = config.with_preset(preset)
+        if not swaps:
+            tuned = dataclasses.replace(tuned, swap_correction=False, adaptive_theta=False)
         return FusionStep(tuned, s, j, geometry)
 
     return build
@@ -62,7 +64,7 @@ def _fusion_step(preset: str, **switches: bool) -> _Builder:
 def _smoothed(
     config: FusionConfig, s: int, j: int, reference: int, geometry: SensorGeometry | None
 ) -> SmoothedFusion:
-    forward = _fusion_step("default")(config, s, j, reference, geometry)
+    forward = FusionStep(config.with_preset("default"), s, j, geometry)
     return SmoothedFusion(forward, forward.config)
 
 
@@ -76,7 +78,7 @@ _BUILDERS: MappingProxyType[str, _Builder] = MappingProxyType(
         "centre_kf": lambda config, s, j, reference, _: CentreKF(config, s, j, reference),
         "average": lambda config, s, j, *_: Average(config, s, j),
         "confidence_average": lambda config, s, j, *_: ConfidenceAverage(config, s, j),
-        "default_noswap": _fusion_step("default", swap_correction=False, adaptive_theta=False),
+        "default_noswap": _fusion_step("default", swaps=False),
         "gated": lambda config, s, j, *_: Gated(config, s, j),
         "smoothed": _smoothed,
     }
