@@ -1,30 +1,51 @@
-"""Fusion step throughput (frames/s), the numpy engine against the filterpy reference.
+"""Fusion throughput (frames/s): the numba kernel, a block at a time and frame by frame, against
+the filterpy reference, for the ``default`` and ``paper`` presets; and the kernel's compile time.
 
-Both run in this process on the same generated recording: a 25-joint Kinect v2 body standing 3 m
-from the centre of 5 sensors on a half circle (the paper's rig), turning about, its limbs
-swinging, so that sensors behind it report mirrored left/right limbs, as a Kinect does. Both
-methods get the rig's geometry, so swap correction and the adaptive vote threshold run (with the
-``default`` preset; ``paper`` has them off). The recording has what real ones have: joints
-resting and swinging fast (so consensus scoring runs), noise growing with depth, outliers, 10 %
+Everything runs in this process on the same generated recording: a 25-joint Kinect v2 body
+standing 3 m from the centre of 5 sensors on a half circle (the paper's rig), turning about, its
+limbs swinging, so that sensors behind it report mirrored left/right limbs, as a Kinect does.
+Every method gets the rig's geometry, so swap correction and the adaptive vote threshold run
+(with ``default``; ``paper`` has them off). The recording has what real ones have: joints resting
+and swinging fast (so consensus scoring runs), noise growing with depth, outliers, 10 %
 dropouts (NaN, invalid), inferred joints, and frames skipped now and then. Every intermediate is
-computed (the engine has no lighter mode). The engine's time is the best of five fresh runs, the
-reference's one run; ``swapped`` and ``raised_theta`` are the fractions of sensor-frames the
-engine relabelled and of votes cast above theta_f, to show the switches were exercised.
+computed (the kernel has no lighter mode).
 
-    python benchmarks/bench_fusion.py                    # default preset, 1500 frames
-    python benchmarks/bench_fusion.py --json --frames 3000 --preset paper
+- ``session_fps``: ``run_block`` over the whole recording in blocks of 1024 frames (how kinlog
+  fuses a session), best of 20 fresh runs.
+- ``engine_fps``: ``step`` frame by frame (live use), best of 5 fresh runs.
+- ``reference_fps``: `fusion.reference.FilterpyReference`, one run.
+- ``ratio`` = session_fps / reference_fps, ``stream_ratio`` = engine_fps / reference_fps.
+- ``swapped`` and ``raised_theta``: the fractions of sensor-frames the kernel relabelled and of
+  votes cast above theta_f, to show the switches were exercised.
+- ``compile_cold_s`` / ``compile_cached_s``: a fresh process building and running every method
+  once with an empty numba cache directory, then again with the cache it left (``--no-compile``
+  skips these).
+
+The flat keys are those of ``--preset`` (``default`` unless told), the other preset's are under
+its name. Both the kernel and the reference are timed in this process, so the ratios hold on a
+busy machine better than the frames/s do.
+
+    python benchmarks/bench_fusion.py                    # 1500 frames, both presets
+    python benchmarks/bench_fusion.py --json --frames 3000
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from fusion import FrameGroup, FusionConfig, FusionStep, SensorGeometry
+from fusion import FrameBlock, FrameGroup, FusionConfig, FusionStep, SensorGeometry
 from fusion.reference import FilterpyReference
+
+BLOCK_FRAMES = 1024
 
 FRAME_NS = 33_333_333
 
@@ -103,14 +124,22 @@ def recording(n_frames: int, n_sensors: int, seed: int = 0) -> list[FrameGroup]:
     return groups
 
 
-def frames_per_second(
-    method_class: type, config: FusionConfig, groups: list[FrameGroup], repeats: int
-) -> float:
-    """Best frames/s of ``repeats`` runs of a fresh method over ``groups``."""
+def reference_fps(config: FusionConfig, groups: list[FrameGroup]) -> float:
+    """Frames/s of one run of the filterpy reference over ``groups``."""
+    n_sensors, n_joints = groups[0].valid.shape
+    reference = FilterpyReference(config, n_sensors, n_joints, rig(n_sensors))
+    start = time.perf_counter()
+    for group in groups:
+        reference.step(group)
+    return len(groups) / (time.perf_counter() - start)
+
+
+def engine_fps(config: FusionConfig, groups: list[FrameGroup], repeats: int) -> float:
+    """Best frames/s of ``repeats`` fresh kernels stepped frame by frame over ``groups``."""
     n_sensors, n_joints = groups[0].valid.shape
     best = float("inf")
     for _ in range(repeats):
-        method = method_class(config, n_sensors, n_joints, rig(n_sensors))
+        method = FusionStep(config, n_sensors, n_joints, rig(n_sensors))
         start = time.perf_counter()
         for group in groups:
             method.step(group)
@@ -118,44 +147,132 @@ def frames_per_second(
     return len(groups) / best
 
 
-def exercised(config: FusionConfig, groups: list[FrameGroup]) -> dict[str, float]:
-    """Fractions of sensor-frames swapped and of votes cast above theta_f, one engine run."""
-    n_sensors, n_joints = groups[0].valid.shape
-    engine = FusionStep(config, n_sensors, n_joints, rig(n_sensors))
-    swapped = raised = votes = 0
-    for group in groups:
-        result = engine.step(group)
-        swapped += int(result.swapped.sum())
-        raised += int((result.theta > config.theta_f).sum())
-        votes += int((result.vote != 0).sum())
-    return {"swapped": swapped / (len(groups) * n_sensors), "raised_theta": raised / max(votes, 1)}
+def session_fps(config: FusionConfig, block: FrameBlock, repeats: int) -> float:
+    """Best frames/s of ``repeats`` fresh kernels fed ``block`` in blocks of `BLOCK_FRAMES`."""
+    n_sensors, n_joints = block.valid.shape[1:]
+    chunks = [
+        FrameBlock(*(field[start : start + BLOCK_FRAMES] for field in block))
+        for start in range(0, block.n_frames, BLOCK_FRAMES)
+    ]
+    best = float("inf")
+    for _ in range(repeats):
+        method = FusionStep(config, n_sensors, n_joints, rig(n_sensors))
+        start = time.perf_counter()
+        for chunk in chunks:
+            method.run_block(chunk)
+        best = min(best, time.perf_counter() - start)
+    return block.n_frames / best
+
+
+def exercised(config: FusionConfig, block: FrameBlock) -> dict[str, float]:
+    """Fractions of sensor-frames swapped and of votes cast above theta_f, one kernel run."""
+    n_sensors, n_joints = block.valid.shape[1:]
+    out = FusionStep(config, n_sensors, n_joints, rig(n_sensors)).run_block(block)
+    votes = max(int((out.vote != 0).sum()), 1)
+    return {
+        "swapped": float(out.swapped.mean()),
+        "raised_theta": int((out.theta > config.theta_f).sum()) / votes,
+    }
+
+
+def preset_figures(preset: str, groups: list[FrameGroup], block: FrameBlock) -> dict[str, float]:
+    """Every figure of one preset on the recording."""
+    config = FusionConfig.preset(preset)
+    n_sensors, n_joints = block.valid.shape[1:]
+    FusionStep(config, n_sensors, n_joints, rig(n_sensors)).step(groups[0])  # compile or load
+    figures = {
+        "session_fps": session_fps(config, block, repeats=20),
+        "engine_fps": engine_fps(config, groups, repeats=5),
+        "reference_fps": reference_fps(config, groups),
+    }
+    figures["ratio"] = figures["session_fps"] / figures["reference_fps"]
+    figures["stream_ratio"] = figures["engine_fps"] / figures["reference_fps"]
+    return figures | exercised(config, block)
+
+
+COMPILE_CHILD = """
+import time
+start = time.perf_counter()
+import numpy as np
+from fusion import METHOD_NAMES, FrameBlock, FrameGroup, FusionConfig, SmoothingMethod, make_method
+from bench_fusion import rig
+group = FrameGroup(0, np.zeros((5, 25, 3)), np.full((5, 25), 2, np.uint8), np.ones((5, 25), bool))
+for name in METHOD_NAMES:
+    method = make_method(name, FusionConfig(), 5, 25, geometry=rig(5))
+    method.step(group)
+    method.run_block(FrameBlock.from_groups([group, group]))
+    if isinstance(method, SmoothingMethod):
+        method.finish()
+print(time.perf_counter() - start)
+"""
+
+
+def compile_seconds() -> dict[str, float]:
+    """Seconds a fresh process takes to import fusion and run every method once (every entry
+    point, ``finish`` included): with an empty numba cache directory (cold: everything compiles),
+    then with the cache that left (cached: the start of every later run on the machine)."""
+    here = Path(__file__).resolve().parent
+    with tempfile.TemporaryDirectory() as cache:
+        path = os.pathsep.join([str(here.parent), str(here), os.environ.get("PYTHONPATH", "")])
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": path}
+        times = []
+        for _ in range(2):
+            done = subprocess.run(
+                [sys.executable, "-c", COMPILE_CHILD],
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            times.append(float(done.stdout.strip().splitlines()[-1]))
+    return {"compile_cold_s": times[0], "compile_cached_s": times[1]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1500, help="frames in the recording")
     parser.add_argument("--sensors", type=int, default=5)
-    parser.add_argument("--preset", choices=["default", "paper"], default="default")
+    parser.add_argument(
+        "--preset", choices=["default", "paper"], default="default", help="the flat keys' preset"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compile timing")
     args = parser.parse_args()
 
-    config = FusionConfig.preset(args.preset)
     groups = recording(args.frames, args.sensors)
-    engine = frames_per_second(FusionStep, config, groups, repeats=5)
-    reference = frames_per_second(FilterpyReference, config, groups, repeats=1)
-    figures = {"engine_fps": engine, "reference_fps": reference, "ratio": engine / reference}
-    figures |= exercised(config, groups)
+    block = FrameBlock.from_groups(groups)
+    other = "paper" if args.preset == "default" else "default"
+    figures: dict[str, object] = dict(preset_figures(args.preset, groups, block))
+    figures[other] = preset_figures(other, groups, block)
+    if not args.no_compile:
+        figures |= compile_seconds()
     if args.json:
         print(json.dumps(figures))
         return
     print(
-        f"fusion step, preset {args.preset}, {args.sensors} sensors x {len(BODY)} joints, "
-        f"{args.frames} frames, all intermediates; swapped {figures['swapped']:.1%} of "
-        f"sensor-frames, {figures['raised_theta']:.1%} of votes above theta_f"
+        f"fusion, {args.sensors} sensors x {len(BODY)} joints, {args.frames} frames, all "
+        f"intermediates, blocks of {BLOCK_FRAMES} frames"
     )
-    for name, fps in (("engine (numpy)", engine), ("reference (filterpy)", reference)):
-        print(f"  {name:22s} {fps:10,.0f} frames/s  {1e6 / fps:9.1f} us/frame")
-    print(f"  {'ratio':22s} {engine / reference:10.1f} x")
+    for preset, numbers in ((args.preset, figures), (other, figures[other])):
+        assert isinstance(numbers, dict)
+        print(
+            f"preset {preset}: swapped {numbers['swapped']:.1%} of sensor-frames, "
+            f"{numbers['raised_theta']:.1%} of votes above theta_f"
+        )
+        for name, key in (
+            ("session (run_block)", "session_fps"),
+            ("engine (step)", "engine_fps"),
+            ("reference (filterpy)", "reference_fps"),
+        ):
+            fps = numbers[key]
+            print(f"  {name:22s} {fps:10,.0f} frames/s  {1e6 / fps:9.1f} us/frame")
+        print(f"  {'ratio (session)':22s} {numbers['ratio']:10.1f} x")
+        print(f"  {'stream ratio (step)':22s} {numbers['stream_ratio']:10.1f} x")
+    if "compile_cold_s" in figures:
+        print(
+            f"compile: cold {figures['compile_cold_s']:.1f} s, "
+            f"cached {figures['compile_cached_s']:.1f} s (import and first call of every method)"
+        )
 
 
 if __name__ == "__main__":
