@@ -33,7 +33,7 @@ class _RawBaseline(KernelMethod):
     ) -> None:
         params = kernel_params(config, reference=reference, raw_weighting=weighting)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.raw_block, params, rig)
+        super().__init__(config, n_sensors, n_joints, kernel.run_raw, params, rig)
 
 
 class Centre(_RawBaseline):
@@ -72,7 +72,7 @@ class CentreKF(KernelMethod):
         self.reference = _checked_reference(reference, n_sensors)
         params = kernel_params(config, reference=reference)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.centre_kf_block, params, rig)
+        super().__init__(config, n_sensors, n_joints, kernel.run_centre_kf, params, rig)
 
 
 class Gated(KernelMethod):
@@ -99,4 +99,4 @@ class Gated(KernelMethod):
         )
         params = kernel_params(own_q, gate=self.gate)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.gated_block, params, rig)
+        super().__init__(config, n_sensors, n_joints, kernel.run_gated, params, rig)

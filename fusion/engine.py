@@ -37,4 +37,4 @@ class FusionStep(KernelMethod):
     ) -> None:
         rig = Rig.of(geometry, n_sensors, n_joints)
         params = kernel_params(config, geometry=geometry is not None)
-        super().__init__(config, n_sensors, n_joints, kernel.fusion_block, params, rig)
+        super().__init__(config, n_sensors, n_joints, kernel.run_fusion, params, rig)

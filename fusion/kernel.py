@@ -28,8 +28,10 @@ from typing import TYPE_CHECKING, Any, TypeVar, cast
 import numpy as np
 from numba import njit
 
+from fusion.block import BlockResult, FilterState, FrameBlock, KernelParams, Rig
+
 if TYPE_CHECKING:
-    from fusion.block import BlockResult, FilterState, FrameBlock, History, KernelParams, Rig
+    from fusion.block import History
 
 _Function = TypeVar("_Function", bound=Callable[..., object])
 _WITHOUT_REFCOUNTS: dict[str, Any] = {"_nrt": False}
@@ -671,6 +673,92 @@ def gated_block(
                 out.fused_measurement[o, j, a] = fused
             out.fused_noise[o, j] = cfg.r0 / count if count > 0 else NAN
             correct(state, j, count > 0, restarting, information, weighted_sum, out, o, cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry points from Python. The records arrive as plain tuples and are named again here: numba
+# types a plain tuple of arrays in C when it dispatches a call, a NamedTuple in Python, which
+# costs more than a frame's fusion. Same classes both ways, so the fields keep their names.
+
+
+@njit(cache=True)
+def run_fusion(
+    frames: tuple[np.ndarray, ...],
+    cfg: tuple[Any, ...],
+    rig: tuple[np.ndarray, ...],
+    state: tuple[np.ndarray, ...],
+    out: tuple[np.ndarray, ...],
+    first: int,
+) -> None:
+    """`fusion_block` of the records given as tuples (`fusion.runner.KernelMethod`)."""
+    fusion_block(
+        FrameBlock(*frames),
+        KernelParams(*cfg),
+        Rig(*rig),
+        FilterState(*state),
+        BlockResult(*out),
+        first,
+    )
+
+
+@njit(cache=True)
+def run_raw(
+    frames: tuple[np.ndarray, ...],
+    cfg: tuple[Any, ...],
+    rig: tuple[np.ndarray, ...],
+    state: tuple[np.ndarray, ...],
+    out: tuple[np.ndarray, ...],
+    first: int,
+) -> None:
+    """`raw_block` of the records given as tuples."""
+    raw_block(
+        FrameBlock(*frames),
+        KernelParams(*cfg),
+        Rig(*rig),
+        FilterState(*state),
+        BlockResult(*out),
+        first,
+    )
+
+
+@njit(cache=True)
+def run_centre_kf(
+    frames: tuple[np.ndarray, ...],
+    cfg: tuple[Any, ...],
+    rig: tuple[np.ndarray, ...],
+    state: tuple[np.ndarray, ...],
+    out: tuple[np.ndarray, ...],
+    first: int,
+) -> None:
+    """`centre_kf_block` of the records given as tuples."""
+    centre_kf_block(
+        FrameBlock(*frames),
+        KernelParams(*cfg),
+        Rig(*rig),
+        FilterState(*state),
+        BlockResult(*out),
+        first,
+    )
+
+
+@njit(cache=True)
+def run_gated(
+    frames: tuple[np.ndarray, ...],
+    cfg: tuple[Any, ...],
+    rig: tuple[np.ndarray, ...],
+    state: tuple[np.ndarray, ...],
+    out: tuple[np.ndarray, ...],
+    first: int,
+) -> None:
+    """`gated_block` of the records given as tuples."""
+    gated_block(
+        FrameBlock(*frames),
+        KernelParams(*cfg),
+        Rig(*rig),
+        FilterState(*state),
+        BlockResult(*out),
+        first,
+    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -111,7 +111,14 @@ class FilterpyReference:
 
     def _predicted(self, joint: int) -> np.ndarray:
         kf = self.filters[joint]
-        return (kf.H @ kf.x).ravel()
+        return np.asarray(kf.H @ kf.x).ravel()
+
+    @property
+    def _rig(self) -> SensorGeometry:
+        """The geometry, which swap correction and adaptive theta are only on with."""
+        if self.geometry is None:
+            raise AssertionError("swap correction and adaptive theta need a geometry")
+        return self.geometry
 
     def _log_likelihood(self, joint: int, z: np.ndarray) -> float:
         """log max(l, l_min) of ``z`` under the prediction of ``joint``."""
@@ -131,15 +138,15 @@ class FilterpyReference:
                 exchanged += self._log_likelihood(partner, z)
         if exchanged != as_reported:
             return exchanged > as_reported
-        return all(fresh[j] for j in self.geometry.torso) and self._faces_away(sensor)
+        return all(fresh[j] for j in self._rig.torso) and self._faces_away(sensor)
 
     def _faces_away(self, sensor: int) -> bool:
         """The predicted torso's normal (left x up, right-handed) points away from ``sensor``."""
-        ls, rs, lh, rh = (self._predicted(int(j)) for j in self.geometry.torso)
+        ls, rs, lh, rh = (self._predicted(int(j)) for j in self._rig.torso)
         left = (ls - rs + lh - rh) / 2
         up = (ls + rs) / 2 - (lh + rh) / 2
         centre = (ls + rs + lh + rh) / 4
-        to_sensor = self.geometry.sensor_positions[sensor] - centre
+        to_sensor = self._rig.sensor_positions[sensor] - centre
         return float(np.dot(np.cross(left, up), to_sensor)) < 0
 
     def _relabelled(self, group: FrameGroup, swapped: np.ndarray) -> FrameGroup:
@@ -159,8 +166,8 @@ class FilterpyReference:
         config = self.config
         if not self._adaptive:
             return config.theta_f
-        origin = self.geometry.sensor_positions[o.sensor]
-        depth = float(np.dot(o.z - origin, self.geometry.sensor_axes[o.sensor]))
+        origin = self._rig.sensor_positions[o.sensor]
+        depth = float(np.dot(o.z - origin, self._rig.sensor_axes[o.sensor]))
         sigma = config.depth_noise_a + config.depth_noise_b * depth**2
         return max(config.theta_f, config.adaptive_theta_k * sigma)
 
@@ -249,7 +256,10 @@ class FilterpyReference:
         fast = positives > len(observations) / 2
         worst = max(o.likelihood_noise for o in observations)
         agreeing = [o for o in observations if fast and o.vote == 1]
-        consensus = sum(o.z for o in agreeing) / len(agreeing) if agreeing else None
+        # (only read for a fast joint, which has an agreeing observation)
+        consensus = (
+            np.asarray(sum(o.z for o in agreeing) / len(agreeing)) if agreeing else predicted
+        )
         for o in observations:
             if (o.vote == 1) != fast:
                 o.noise = worst * self.config.discontinuity_gain
@@ -265,7 +275,7 @@ class FilterpyReference:
     def _fuse(observations: list[_Observation]) -> tuple[np.ndarray, float]:
         """Inverse-variance fusion: R = 1 / sum(1 / r_i), z = R sum(z_i / r_i)."""
         R = 1.0 / sum(1.0 / o.noise for o in observations)
-        return R * sum(o.z / o.noise for o in observations), R
+        return np.asarray(R * sum(o.z / o.noise for o in observations)), R
 
     def _record_state(self, kf: KalmanFilter, joint: int, result: StepResult) -> None:
         x = kf.x.ravel()

@@ -1,9 +1,10 @@
-"""What every method object is: a kernel function of `fusion.kernel`, its constants, its rig and
+"""What every method object is: a kernel entry of `fusion.kernel`, its constants, its rig and
 the filter state it carries, behind the two entry points, ``step`` and ``run_block``."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -12,9 +13,12 @@ from fusion.config import FusionConfig
 from fusion.frames import FrameGroup, check_group
 from fusion.result import StepResult
 
-Kernel = Callable[[FrameBlock, KernelParams, Rig, FilterState, BlockResult, int], None]
-"""A block kernel of `fusion.kernel`: frames, params, rig and state in, ``out`` filled from
-index ``first`` on."""
+Records = tuple[np.ndarray, ...]
+Kernel = Callable[[Records, tuple[Any, ...], Records, Records, Records, int], None]
+"""A kernel entry of `fusion.kernel` (``run_fusion``, ``run_raw``, ...): the `FrameBlock`, the
+`KernelParams`, the `Rig` and the `FilterState` in, the `BlockResult` filled from row ``first``
+on, each passed as ``tuple(record)`` (numba dispatches plain tuples several times faster than
+NamedTuples; the kernel names them again)."""
 
 STEP_POOL_FRAMES = 32
 """Frames of output `step` allocates at once and hands out one by one: allocating 19 arrays
@@ -42,11 +46,23 @@ class KernelMethod:
     ) -> None:
         self.config = config
         self.n_sensors, self.n_joints = n_sensors, n_joints
-        self.state = FilterState.start(config, n_joints)
-        """The filter state, carried between frames and blocks (the posterior between them)."""
-        self._kernel, self._params, self._rig = kernel, params, rig
+        self._state = FilterState.start(config, n_joints)
+        self.params = params
+        """The constants the kernel runs with."""
+        self.rig = rig
+        """The rig the kernel runs with (no pairs, zero coordinates without a geometry)."""
+        self._kernel = kernel
+        self._fixed = (tuple(params), tuple(rig), tuple(self._state))
+        """The records that do not change between calls, as the kernel takes them."""
         self._pool = BlockResult.empty(0, n_sensors, n_joints)
+        self._pool_records: Records = tuple(self._pool)
         self._pool_used = 0
+
+    @property
+    def state(self) -> FilterState:
+        """The filter state, carried between frames and blocks (the posterior between them);
+        the kernel updates its arrays in place."""
+        return self._state
 
     def step(self, group: FrameGroup) -> StepResult:
         """Fuse one frame group and advance the state to its time. The result's arrays are
@@ -55,9 +71,10 @@ class KernelMethod:
         block = checked_block(FrameBlock.from_group(group), self.n_sensors, self.n_joints)
         if self._pool_used == self._pool.n_frames:
             self._pool = BlockResult.empty(STEP_POOL_FRAMES, self.n_sensors, self.n_joints)
+            self._pool_records = tuple(self._pool)
             self._pool_used = 0
         row, self._pool_used = self._pool_used, self._pool_used + 1
-        self._kernel(block, self._params, self._rig, self.state, self._pool, row)
+        self._kernel(tuple(block), *self._fixed, self._pool_records, row)
         return self._pool.frame(row)
 
     def run_block(self, block: FrameBlock) -> BlockResult:
@@ -65,7 +82,7 @@ class KernelMethod:
         intermediate of every frame, in fresh arrays."""
         block = checked_block(block, self.n_sensors, self.n_joints)
         out = BlockResult.empty(block.n_frames, self.n_sensors, self.n_joints)
-        self._kernel(block, self._params, self._rig, self.state, out, 0)
+        self._kernel(tuple(block), *self._fixed, tuple(out), 0)
         return out
 
     def covariances(self) -> np.ndarray:

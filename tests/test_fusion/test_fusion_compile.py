@@ -47,12 +47,13 @@ def test_a_second_process_loads_the_kernel_from_the_cache(tmp_path):
     files = snapshot(tmp_path)
     second = run_child(tmp_path)
     # the first process compiled (a fresh cache has nothing to hit) and wrote index files
-    assert first["fusion_block"] == [0, 1]
+    assert first["run_fusion"] == [0, 1] and first["fusion_block"] == [0, 1]
     assert all(hits == 0 for hits, _ in first.values())
     assert sum(misses for _, misses in first.values()) > 5  # the block and its equations
     assert any(name.endswith(".nbi") for name in files)
-    assert any("fusion_block" in name for name in files)
-    # the second loaded the block kernel, compiled nothing, and wrote nothing new
-    assert second["fusion_block"] == [1, 0]
+    assert any("run_fusion" in name for name in files)
+    # the second loaded the entry (and with it everything it calls), compiled nothing, and
+    # wrote nothing new
+    assert second["run_fusion"] == [1, 0]
     assert all(misses == 0 for _, misses in second.values())
     assert snapshot(tmp_path) == files
