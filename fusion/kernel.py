@@ -5,18 +5,21 @@ One module on purpose: numba's on-disk cache (``cache=True``) checks the source 
 compiled function, not of the functions it calls, so a kernel split over files could load a
 stale machine-code copy of a callee after an edit. Here, any edit recompiles everything.
 
-Conventions. Every function takes arrays and scalars only (no Python objects), in fixed types:
-float64 coordinates, int64 times in ns, uint8 tracking states, bool masks. The inputs come in
-`fusion.block.FrameBlock` records, the outputs go to a `fusion.block.BlockResult` (leading frame
-axis ``k``), the filter state lives in a `fusion.block.FilterState` the caller keeps between
-blocks, and the constants in a `fusion.block.KernelParams`, ``cfg``: all four are read by field
-name. Per joint and axis the state is [p, v] (constant velocity) or p (position
-model), and the three axes share one covariance, kept as its entries pp, pv, vv (pv = vv = 0
-with the position model), exactly (docs/method.md, "State model").
+Conventions. Nopython mode throughout (no object mode), in fixed types: float64 coordinates,
+int64 times in ns, uint8 tracking states, bool masks. The inputs come in a
+`fusion.block.FrameBlock`, the outputs go to a `fusion.block.BlockResult` (frame ``k`` of the
+block to row ``o = first + k``), the filter state lives in a `fusion.block.FilterState` the
+caller keeps between blocks, the rig in a `fusion.block.Rig` and the constants in a
+`fusion.block.KernelParams`, ``cfg``: all are NamedTuples, read by field name. Per joint and axis
+the state is [p, v] (constant velocity) or p (position model), and the three axes share one
+covariance, kept as its entries pp, pv, vv (pv = vv = 0 with the position model), exactly
+(docs/method.md, "State model").
 
-Reading order: the equations as scalar functions (clock, predict, likelihood noise, vote,
-discontinuity, consensus, inferred gain, fuse, update, swap correction, adaptive theta), then
-``fusion_block``, the proposed method frame by frame, then the baselines and the RTS smoother.
+Reading order: the equations (clock, Kalman predict / update / restart, observation, likelihood
+noise, vote and its threshold, discontinuity, inferred gain, swap correction), then
+``fusion_frame``, the proposed method frame by frame in its order (consensus and fusion are
+written out there), then the baselines, the entry points Python calls (``run_*``) and the RTS
+smoother.
 """
 
 from __future__ import annotations
@@ -198,9 +201,9 @@ def likelihood(d2: float) -> float:
 
 
 @equation
-def likelihood_noise(d2: float, cfg: KernelParams) -> float:
+def likelihood_noise(l: float, cfg: KernelParams) -> float:  # noqa: E741
     """r = r0 / max(l, l_min): the less likely the observation, the noisier."""
-    return cfg.r0 / max(likelihood(d2), cfg.l_min)
+    return cfg.r0 / max(l, cfg.l_min)
 
 
 @equation
@@ -416,8 +419,9 @@ def fusion_frame(
             else:
                 d2 = mahalanobis_d2(z[s, j], predicted, innovation_variance)
                 out.d2[o, s, j] = d2
-                out.likelihood[o, s, j] = likelihood(d2)
-                out.likelihood_noise[o, s, j] = likelihood_noise(d2, cfg)
+                l = likelihood(d2)  # noqa: E741
+                out.likelihood[o, s, j] = l
+                out.likelihood_noise[o, s, j] = likelihood_noise(l, cfg)
                 theta = vote_threshold(z[s, j], s, rig, cfg)
                 vote = motion_vote(squared_distance(z[s, j], previous[j]), theta)
                 out.theta[o, s, j] = theta
@@ -453,9 +457,8 @@ def fusion_frame(
             if moved[s, j] != fast:
                 noise = discontinuity_noise(worst, cfg)
             elif rescore and moved[s, j]:
-                noise = likelihood_noise(
-                    mahalanobis_d2(z[s, j], consensus, innovation_variance), cfg
-                )
+                d2 = mahalanobis_d2(z[s, j], consensus, innovation_variance)
+                noise = likelihood_noise(likelihood(d2), cfg)
             else:
                 noise = out.likelihood_noise[o, s, j]
             noise = inferred_noise(noise, tracking[s, j], cfg)
