@@ -95,14 +95,14 @@ def checked_block(block: FrameBlock, n_sensors: int, n_joints: int) -> FrameBloc
             f"the method was built for (n, {n_sensors}, {n_joints}[, 3])"
         )
     return FrameBlock(
-        t_ns=_fixed(block.t_ns, np.int64),
-        positions=_fixed(block.positions, np.float64),
-        tracking_state=_fixed(block.tracking_state, np.uint8),
-        valid=_fixed(block.valid, np.bool_),
+        t_ns=fixed_type(block.t_ns, np.int64),
+        positions=fixed_type(block.positions, np.float64),
+        tracking_state=fixed_type(block.tracking_state, np.uint8),
+        valid=fixed_type(block.valid, np.bool_),
     )
 
 
-def _fixed(array: np.ndarray, dtype: type) -> np.ndarray:
+def fixed_type(array: np.ndarray, dtype: type) -> np.ndarray:
     """``array`` itself if it is C-contiguous, writeable and of ``dtype``, else such a copy: one
     array type per field, so the kernel compiles once."""
     if array.dtype == dtype and array.flags.c_contiguous and array.flags.writeable:
@@ -213,6 +213,14 @@ class BlockResult(NamedTuple):
     def as_dict(self) -> dict[str, np.ndarray]:
         """Every field by name."""
         return {name: getattr(self, name) for name in self._fields}
+
+    def frame_arrays(self) -> list[dict[str, np.ndarray]]:
+        """Per frame, the array fields of its `StepResult` by name (views; not t_ns and dt_s,
+        which a `StepResult` holds as Python numbers): every frame's at once, which costs a
+        fraction of `frame` per frame."""
+        names = self._fields[2:]
+        rows = zip(*(list(getattr(self, name)) for name in names), strict=True)
+        return [dict(zip(names, views, strict=True)) for views in rows]
 
 
 class FilterState(NamedTuple):

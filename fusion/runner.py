@@ -8,7 +8,15 @@ from typing import Any
 
 import numpy as np
 
-from fusion.block import BlockResult, FilterState, FrameBlock, KernelParams, Rig, checked_block
+from fusion.block import (
+    BlockResult,
+    FilterState,
+    FrameBlock,
+    KernelParams,
+    Rig,
+    checked_block,
+    fixed_type,
+)
 from fusion.config import FusionConfig
 from fusion.frames import FrameGroup, check_group
 from fusion.result import StepResult
@@ -56,6 +64,7 @@ class KernelMethod:
         """The records that do not change between calls, as the kernel takes them."""
         self._pool = BlockResult.empty(0, n_sensors, n_joints)
         self._pool_records: Records = tuple(self._pool)
+        self._pool_rows: list[dict[str, np.ndarray]] = []
         self._pool_used = 0
 
     @property
@@ -67,15 +76,22 @@ class KernelMethod:
     def step(self, group: FrameGroup) -> StepResult:
         """Fuse one frame group and advance the state to its time. The result's arrays are
         its own (see `STEP_POOL_FRAMES`)."""
-        check_group(group, self.n_sensors, self.n_joints)
-        block = checked_block(FrameBlock.from_group(group), self.n_sensors, self.n_joints)
+        check_group(group, self.n_sensors, self.n_joints)  # FrameGroup checked the rest
+        block = FrameBlock(
+            t_ns=np.array([group.t_ns], dtype=np.int64),
+            positions=fixed_type(group.positions, np.float64)[None],
+            tracking_state=fixed_type(group.tracking_state, np.uint8)[None],
+            valid=fixed_type(group.valid, np.bool_)[None],
+        )
         if self._pool_used == self._pool.n_frames:
             self._pool = BlockResult.empty(STEP_POOL_FRAMES, self.n_sensors, self.n_joints)
             self._pool_records = tuple(self._pool)
+            self._pool_rows = self._pool.frame_arrays()
             self._pool_used = 0
         row, self._pool_used = self._pool_used, self._pool_used + 1
         self._kernel(tuple(block), *self._fixed, self._pool_records, row)
-        return self._pool.frame(row)
+        t_ns, dt_s = self._pool.t_ns[row], self._pool.dt_s[row]
+        return StepResult(t_ns=int(t_ns), dt_s=float(dt_s), **self._pool_rows[row])
 
     def run_block(self, block: FrameBlock) -> BlockResult:
         """Fuse the frames of ``block`` in order, advancing the state to its last frame; every
