@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 
-from fusion import kernel
 from fusion.block import Rig, kernel_params
 from fusion.chisquare import chi_square_3_quantile
 from fusion.config import FusionConfig
@@ -33,7 +32,7 @@ class _RawBaseline(KernelMethod):
     ) -> None:
         params = kernel_params(config, reference=reference, raw_weighting=weighting)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.run_raw, params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_raw", params, rig)
 
 
 class Centre(_RawBaseline):
@@ -72,7 +71,7 @@ class CentreKF(KernelMethod):
         self.reference = _checked_reference(reference, n_sensors)
         params = kernel_params(config, reference=reference)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.run_centre_kf, params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_centre_kf", params, rig)
 
 
 class Gated(KernelMethod):
@@ -99,4 +98,4 @@ class Gated(KernelMethod):
         )
         params = kernel_params(own_q, gate=self.gate)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, kernel.run_gated, params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_gated", params, rig)

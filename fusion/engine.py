@@ -3,7 +3,6 @@ method object: `fusion.kernel.fusion_block` with its constants, rig and state.""
 
 from __future__ import annotations
 
-from fusion import kernel
 from fusion.block import Rig, kernel_params
 from fusion.config import FusionConfig
 from fusion.geometry import SensorGeometry
@@ -37,4 +36,4 @@ class FusionStep(KernelMethod):
     ) -> None:
         rig = Rig.of(geometry, n_sensors, n_joints)
         params = kernel_params(config, geometry=geometry is not None)
-        super().__init__(config, n_sensors, n_joints, kernel.run_fusion, params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_fusion", params, rig)

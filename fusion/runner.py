@@ -3,6 +3,7 @@ the filter state it carries, behind the two entry points, ``step`` and ``run_blo
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
@@ -28,6 +29,14 @@ Kernel = Callable[[Records, tuple[Any, ...], Records, Records, Records, int], No
 on, each passed as ``tuple(record)`` (numba dispatches plain tuples several times faster than
 NamedTuples; the kernel names them again)."""
 
+
+def compiled_kernel(name: str) -> Any:
+    """The function ``name`` of `fusion.kernel`, imported on first use: ``import fusion`` does
+    not import numba (half a second or more), only building a method does; nothing compiles
+    before the first call (then once per machine, numba's cache)."""
+    return getattr(importlib.import_module("fusion.kernel"), name)
+
+
 STEP_POOL_FRAMES = 32
 """Frames of output `step` allocates at once and hands out one by one: allocating 19 arrays
 costs more than fusing a frame, so `step` fills row i of a 32-frame `BlockResult` and returns
@@ -48,7 +57,7 @@ class KernelMethod:
         config: FusionConfig,
         n_sensors: int,
         n_joints: int,
-        kernel: Kernel,
+        kernel: str,
         params: KernelParams,
         rig: Rig,
     ) -> None:
@@ -59,7 +68,8 @@ class KernelMethod:
         """The constants the kernel runs with."""
         self.rig = rig
         """The rig the kernel runs with (no pairs, zero coordinates without a geometry)."""
-        self._kernel = kernel
+        self._kernel: Kernel = compiled_kernel(kernel)
+        """The entry of `fusion.kernel` named ``kernel``."""
         self._fixed = (tuple(params), tuple(rig), tuple(self._state))
         """The records that do not change between calls, as the kernel takes them."""
         self._pool = BlockResult.empty(0, n_sensors, n_joints)

@@ -14,13 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fusion import kernel
 from fusion.block import BlockResult, FrameBlock, History
 from fusion.config import FusionConfig
 from fusion.errors import FusionError
 from fusion.frames import FrameGroup
 from fusion.result import StepResult
-from fusion.runner import KernelMethod
+from fusion.runner import KernelMethod, compiled_kernel
 
 
 @dataclass(slots=True)
@@ -114,7 +113,7 @@ class ForwardHistory:
         )
         constant_velocity = self.config.motion_model == "constant_velocity"
         q = self.config.q_accel if constant_velocity else self.config.q_position
-        kernel.rts_smooth(history, constant_velocity, q)
+        compiled_kernel("rts_smooth")(history, constant_velocity, q)
         return SmoothedTrack(
             t_ns=kept["t_ns"].astype(np.int64),
             position=history.position,
