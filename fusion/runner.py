@@ -1,0 +1,116 @@
+"""What every method object is: a kernel entry of `fusion.kernel`, its constants, its rig and
+the filter state it carries, behind the two entry points, ``step`` and ``run_block``."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from fusion.block import (
+    BlockResult,
+    FilterState,
+    FrameBlock,
+    KernelParams,
+    Rig,
+    checked_block,
+    fixed_type,
+)
+from fusion.config import FusionConfig
+from fusion.frames import FrameGroup, check_group
+from fusion.result import StepResult
+
+Records = tuple[np.ndarray, ...]
+Kernel = Callable[[Records, tuple[Any, ...], Records, Records, Records, int], None]
+"""A kernel entry of `fusion.kernel` (``run_fusion``, ``run_raw``, ...): the `FrameBlock`, the
+`KernelParams`, the `Rig` and the `FilterState` in, the `BlockResult` filled from row ``first``
+on, each passed as ``tuple(record)`` (numba dispatches plain tuples several times faster than
+NamedTuples; the kernel names them again)."""
+
+
+def compiled_kernel(name: str) -> Any:
+    """The function ``name`` of `fusion.kernel`, imported on first use: ``import fusion`` does
+    not import numba (half a second or more), only building a method does; nothing compiles
+    before the first call (then once per machine, numba's cache)."""
+    return getattr(importlib.import_module("fusion.kernel"), name)
+
+
+STEP_POOL_FRAMES = 32
+"""Frames of output `step` allocates at once and hands out one by one: allocating 19 arrays
+costs more than fusing a frame, so `step` fills row i of a 32-frame `BlockResult` and returns
+views of it. Each result owns its row alone (no row is ever written twice); a result kept
+keeps its pool (about 0.3 MB for 5 sensors x 25 joints) alive."""
+
+
+class KernelMethod:
+    """A fusion method run by one compiled kernel, streaming or a block at a time.
+
+    ``step(group)`` fuses one frame group (live use); ``run_block(block)`` fuses a block of n
+    frames in one compiled call and returns every intermediate with a leading frame axis. Both
+    advance the same `FilterState`, so they can be mixed, and a session cut into blocks of any
+    size gives the same results as one fed frame by frame: memory stays that of one block."""
+
+    def __init__(
+        self,
+        config: FusionConfig,
+        n_sensors: int,
+        n_joints: int,
+        kernel: str,
+        params: KernelParams,
+        rig: Rig,
+    ) -> None:
+        self.config = config
+        self.n_sensors, self.n_joints = n_sensors, n_joints
+        self._state = FilterState.start(config, n_joints)
+        self.params = params
+        """The constants the kernel runs with."""
+        self.rig = rig
+        """The rig the kernel runs with (no pairs, zero coordinates without a geometry)."""
+        self._kernel: Kernel = compiled_kernel(kernel)
+        """The entry of `fusion.kernel` named ``kernel``."""
+        self._fixed = (tuple(params), tuple(rig), tuple(self._state))
+        """The records that do not change between calls, as the kernel takes them."""
+        self._pool = BlockResult.empty(0, n_sensors, n_joints)
+        self._pool_records: Records = tuple(self._pool)
+        self._pool_rows: list[dict[str, np.ndarray]] = []
+        self._pool_used = 0
+
+    @property
+    def state(self) -> FilterState:
+        """The filter state, carried between frames and blocks (the posterior between them);
+        the kernel updates its arrays in place."""
+        return self._state
+
+    def step(self, group: FrameGroup) -> StepResult:
+        """Fuse one frame group and advance the state to its time. The result's arrays are
+        its own (see `STEP_POOL_FRAMES`)."""
+        check_group(group, self.n_sensors, self.n_joints)  # FrameGroup checked the rest
+        block = FrameBlock(
+            t_ns=np.array([group.t_ns], dtype=np.int64),
+            positions=fixed_type(group.positions, np.float64)[None],
+            tracking_state=fixed_type(group.tracking_state, np.uint8)[None],
+            valid=fixed_type(group.valid, np.bool_)[None],
+        )
+        if self._pool_used == self._pool.n_frames:
+            self._pool = BlockResult.empty(STEP_POOL_FRAMES, self.n_sensors, self.n_joints)
+            self._pool_records = tuple(self._pool)
+            self._pool_rows = self._pool.frame_arrays()
+            self._pool_used = 0
+        row, self._pool_used = self._pool_used, self._pool_used + 1
+        self._kernel(tuple(block), *self._fixed, self._pool_records, row)
+        t_ns, dt_s = self._pool.t_ns[row], self._pool.dt_s[row]
+        return StepResult(t_ns=int(t_ns), dt_s=float(dt_s), **self._pool_rows[row])
+
+    def run_block(self, block: FrameBlock) -> BlockResult:
+        """Fuse the frames of ``block`` in order, advancing the state to its last frame; every
+        intermediate of every frame, in fresh arrays."""
+        block = checked_block(block, self.n_sensors, self.n_joints)
+        out = BlockResult.empty(block.n_frames, self.n_sensors, self.n_joints)
+        self._kernel(tuple(block), *self._fixed, tuple(out), 0)
+        return out
+
+    def covariances(self) -> np.ndarray:
+        """(J, n, n) per-axis covariance of every joint now, n = 2 (constant velocity) or 1."""
+        return self.state.covariances(self.config.motion_model == "constant_velocity")
