@@ -23,8 +23,12 @@ def imported(path: Path) -> set[str]:
     return names
 
 
-def test_the_package_has_its_modules():
-    assert {"engine.py", "baselines.py", "reference.py", "config.py"} <= {m.name for m in MODULES}
+def test_every_module_is_checked():
+    """The parametrized checks below see every module, the kernel's included (an empty glob
+    would pass them all)."""
+    names = {m.name for m in MODULES}
+    assert {"kernel.py", "reference.py", "methods.py"} <= names
+    assert len(MODULES) == len(list(FUSION.glob("*.py")))
 
 
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: p.name)
