@@ -3,8 +3,10 @@
 ezc3d (pyomeca's maintained reader, the source of the shared Vicon file) parses the binary
 format; this module maps it onto the common schema: every 3D point is a joint named by its
 label (subject-prefixed labels such as ``boite:gauche_ext`` kept as they are), units from
-``POINT:UNITS``, rate from ``POINT:RATE``. A negative residual marks an invalid point:
-tracking state 0 and a NaN position; the residuals themselves go to ``extra.residual``.
+``POINT:UNITS``, rate from ``POINT:RATE``, coordinates ``lab_z_up`` (the C3D convention)
+unless the file's ``KINLOG:COORDINATES`` parameter (kinlog's own exports) names another.
+A negative residual marks an invalid point: tracking state 0 and a NaN position; the
+residuals themselves go to ``extra.residual``.
 Analog channels (force plates, EMG) are out of scope and reported as skipped.
 
 ezc3d reads a whole file at once; C3D files hold one trial (minutes, tens of MB), and the
@@ -23,6 +25,7 @@ import pyarrow as pa
 from converters.base import DEFAULT_BATCH_ROWS, FileReader, describe_file
 from converters.errors import ConversionError
 from converters.schema import (
+    COORDINATES,
     NOT_TRACKED,
     TRACKED,
     build_batch,
@@ -86,7 +89,7 @@ class C3dReader(FileReader):
         model = model_from_names(
             f"c3d:{self.path.stem}", _unique(labels[: self.points.shape[1]]), []
         )
-        self.meta = describe_file(self, model, "lab_z_up", FORMAT, self.rate_hz)
+        self.meta = describe_file(self, model, self._coordinates(c3d), FORMAT, self.rate_hz)
         self.extra_type = pa.struct(
             [
                 pa.field(
@@ -98,6 +101,15 @@ class C3dReader(FileReader):
         )
         self.schema = make_schema(self.meta, extra=self.extra_type)
         return self
+
+    def _coordinates(self, c3d: dict[str, Any]) -> str:
+        """The points' convention: ``KINLOG:COORDINATES`` where kinlog wrote the file (its
+        exports may be in a camera frame), else ``lab_z_up``, the C3D convention."""
+        given = _values(c3d["parameters"].get("KINLOG", {}), "COORDINATES", None)
+        name = str(given[0]).strip() if given else ""
+        if name and name not in COORDINATES:
+            self.report.notes.append(f"unknown KINLOG:COORDINATES {name!r}: read as lab_z_up")
+        return name if name in COORDINATES else "lab_z_up"
 
     def _note_analogs(self, c3d: dict[str, Any]) -> None:
         analog = c3d["parameters"].get("ANALOG", {})

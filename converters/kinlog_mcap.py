@@ -11,6 +11,10 @@ source or the fused skeleton) gets two channels:
 - ``/kinlog/<stream>/scene``: a ``foxglove.SceneUpdate`` per row (a sphere per joint, a line
   list of the bones) in one world frame with z up, so Foxglove draws the skeletons upright.
 
+Beside the streams, :meth:`KinlogMcapWriter.write_transforms` writes ``foxglove.FrameTransform``
+messages on :data:`TF_TOPIC` (where each sensor's frame sits in the world frame), so
+Foxglove's 3D panel can show the sensors' axes and draw anything in their frames.
+
 The stream's Arrow schema (with its kinlog metadata) goes into a ``kinlog.stream`` metadata
 record, so the reader restores the exact column types and ``StreamMeta``: a kinlog Arrow
 table written here and read back is equal column for column.
@@ -53,6 +57,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 STREAM_RECORD = "kinlog.stream"
 SKELETON_SCHEMA = "kinlog.Skeleton"
 SCENE_SCHEMA = "foxglove.SceneUpdate"
+TRANSFORM_SCHEMA = "foxglove.FrameTransform"
+TF_TOPIC = "/kinlog/tf"
 SCENE_FRAME = "kinlog_world"
 FUSED_STREAM = "fused"
 
@@ -177,6 +183,51 @@ SCENE_JSON_SCHEMA: dict[str, Any] = {
         },
     },
 }
+
+
+TRANSFORM_JSON_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": TRANSFORM_SCHEMA,
+    "description": "A transform between two reference frames in 3D space (Foxglove's "
+    "FrameTransform: the pose of the child frame in the parent frame)",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _XYZ,
+        "rotation": _QUATERNION,
+    },
+    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+}
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
+    m = np.asarray(rotation, dtype=np.float64)
+    w = 0.5 * np.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2]))
+    x = 0.5 * np.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2]))
+    y = 0.5 * np.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2]))
+    z = 0.5 * np.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2]))
+    x = float(np.copysign(x, m[2, 1] - m[1, 2]))
+    y = float(np.copysign(y, m[0, 2] - m[2, 0]))
+    z = float(np.copysign(z, m[1, 0] - m[0, 1]))
+    norm = float(np.sqrt(x * x + y * y + z * z + w * w))
+    return x / norm, y / norm, z / norm, float(w) / norm
+
+
+def frame_transform(parent: str, child: str, pose: np.ndarray, t_ns: int) -> dict[str, Any]:
+    """A ``foxglove.FrameTransform``: ``pose`` (4x4) maps ``child`` coordinates into
+    ``parent`` ones (the child frame's pose in the parent)."""
+    x, y, z, w = quaternion_xyzw(pose[:3, :3])
+    tx, ty, tz = (float(v) for v in pose[:3, 3])
+    return {
+        "timestamp": _time(t_ns),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": {"x": tx, "y": ty, "z": tz},
+        "rotation": {"x": x, "y": y, "z": z, "w": w},
+    }
 
 
 def skeleton_topic(stream: str) -> str:
@@ -398,8 +449,10 @@ class KinlogMcapWriter:
                 for name, doc in (
                     (SKELETON_SCHEMA, SKELETON_JSON_SCHEMA),
                     (SCENE_SCHEMA, SCENE_JSON_SCHEMA),
+                    (TRANSFORM_SCHEMA, TRANSFORM_JSON_SCHEMA),
                 )
             }
+            self._tf_channel: int | None = None
             self._mcap.add_metadata("kinlog", {"kinlog_version": kinlog_version(), **self.info})
         except OSError as err:
             self._stack.close()
@@ -444,6 +497,26 @@ class KinlogMcapWriter:
             clock_offset_ns,
             _PALETTE[(self._streams - 1) % len(_PALETTE)],
         )
+
+    def write_transforms(self, transforms: list[tuple[str, str, np.ndarray]], t_ns: int) -> None:
+        """Write ``foxglove.FrameTransform`` messages on :data:`TF_TOPIC` at ``t_ns``: one per
+        (parent frame, child frame, 4x4 child -> parent). Foxglove holds a transform until a
+        newer one, so fixed sensors need one message each at the start."""
+        if self._tf_channel is None:
+            self._tf_channel = self._mcap.register_channel(
+                TF_TOPIC, "json", self._schemas[TRANSFORM_SCHEMA]
+            )
+        t_ns = max(int(t_ns), 0)
+        for parent, child, pose in transforms:
+            doc = frame_transform(parent, child, pose, t_ns)
+            self._mcap.add_message(
+                self._tf_channel,
+                log_time=t_ns,
+                publish_time=t_ns,
+                data=json.dumps(doc, separators=(",", ":")).encode(),
+                sequence=self.messages % 2**32,
+            )
+            self.messages += 1
 
     def write(self, stream: McapStream, batch: pa.RecordBatch) -> None:
         """Write every row of ``batch``: its skeleton message and its scene update."""

@@ -9,6 +9,10 @@ with frames counted from 1. Every cell is followed by a tab, as OpenSim writes i
 counts the empty cells of a missing marker between tabs, so a missing last marker would
 otherwise lose its cells. Missing markers are empty cells (OpenSim reads them as NaN).
 
+A ``comment`` (kinlog: the coordinate frame) goes into a fifth field of the first line, after
+the file name: OpenSim keeps that line whole as the table's ``header`` metadata and Pose2Sim
+skips it, so neither is disturbed; tabs and newlines in it are folded to spaces.
+
 kinlog writes no TRC reader: the format carries no coordinate convention or tracking states,
 so reading one back could not restore a kinlog stream's metadata.
 """
@@ -53,6 +57,7 @@ class TrcWriter:
         rate_hz: float,
         n_frames: int,
         units: str = "mm",
+        comment: str | None = None,
     ) -> None:
         if units not in UNITS:
             raise ValueError(f"units must be one of {sorted(UNITS)}, got {units!r}")
@@ -61,6 +66,7 @@ class TrcWriter:
         self.rate_hz = rate_hz
         self.n_frames = n_frames
         self.units = units
+        self.comment = None if comment is None else " ".join(comment.split())
         self.written = 0
         self._stack = ExitStack()
 
@@ -81,8 +87,11 @@ class TrcWriter:
         values = (rate, rate, self.n_frames, len(self.markers), self.units, rate, 1, self.n_frames)
         names = "".join(f"{name}\t\t\t" for name in self.markers)
         xyz = "".join(f"X{i}\tY{i}\tZ{i}\t" for i in range(1, len(self.markers) + 1))
+        first = f"PathFileType\t4\t(X/Y/Z)\t{self.path.name}"
+        if self.comment:
+            first += f"\t{self.comment}"
         return (
-            f"PathFileType\t4\t(X/Y/Z)\t{self.path.name}\n"
+            f"{first}\n"
             + "\t".join(HEADER_KEYS)
             + "\n"
             + "\t".join(str(v) for v in values)

@@ -1,4 +1,5 @@
-"""``kinlog export``: a session for tools without kinlog (Parquet, MCAP, TRC, C3D)."""
+"""``kinlog export``: a session for tools without kinlog (Parquet, MCAP, ROS 2 bag, TRC, C3D,
+BVH)."""
 
 from __future__ import annotations
 
@@ -33,28 +34,52 @@ def export_command(
         Path | None, typer.Option(help="OpenSim TRC file of the fusion grid (mm).")
     ] = None,
     c3d: Annotated[Path | None, typer.Option(help="C3D file of the fusion grid (mm).")] = None,
+    bvh: Annotated[
+        Path | None,
+        typer.Option(help="BVH file of the fused skeleton (Kinect v2 hierarchy, cm)."),
+    ] = None,
+    ros2: Annotated[
+        Path | None,
+        typer.Option(help="ROS 2 bag folder: tf2_msgs/TFMessage and a MarkerArray per frame."),
+    ] = None,
+    frame: Annotated[
+        str,
+        typer.Option(
+            help="lab: on the floor, y up (TRC, BVH) or z up (C3D, MCAP, ROS 2); "
+            "camera: the reference sensor's frame."
+        ),
+    ] = "lab",
     method: MethodOption = None,
     config: ConfigOption = None,
     preset: PresetAlias = None,
     json_out: JsonFlag = False,
 ) -> None:
-    """Export a session for tools without kinlog (Parquet, MCAP, TRC, C3D)."""
+    """Export a session for tools without kinlog (Parquet, MCAP, ROS 2, TRC, C3D, BVH)."""
+    from kinlog.io.bvh import export_bvh
     from kinlog.io.export import export_parquet
+    from kinlog.io.frames import FRAMES
     from kinlog.io.interchange import export_c3d, export_mcap, export_trc
+    from kinlog.io.ros2 import export_ros2
     from kinlog.session.directory import open_session
 
-    if parquet is None and mcap is None and trc is None and c3d is None:
-        raise KinlogError("nothing to export: give --parquet DIR, --mcap, --trc or --c3d FILE")
+    targets = {"mcap": (mcap, export_mcap), "ros2": (ros2, export_ros2),
+               "trc": (trc, export_trc), "c3d": (c3d, export_c3d),
+               "bvh": (bvh, export_bvh)}  # fmt: skip
+    if parquet is None and all(path is None for path, _ in targets.values()):
+        raise KinlogError(
+            "nothing to export: give --parquet DIR, --ros2 DIR, --mcap, --trc, --c3d or --bvh FILE"
+        )
+    if frame not in FRAMES:
+        raise KinlogError(f"--frame must be one of {', '.join(FRAMES)}, not {frame!r}")
     name = chosen_method(method, preset)
     fusion = fusion_config(config)
     session = open_session(session_dir)
     doc: dict[str, object] = {}
     if parquet is not None:
         doc["parquet"] = export_parquet(session, parquet, name, fusion)
-    for kind, path, export in (("mcap", mcap, export_mcap), ("trc", trc, export_trc),
-                               ("c3d", c3d, export_c3d)):  # fmt: skip
+    for kind, (path, export) in targets.items():
         if path is not None:
-            doc[kind] = export(session, path, name, fusion)
+            doc[kind] = export(session, path, name, fusion, frame=frame)
     if json_out:
         emit_json(doc)
     else:
