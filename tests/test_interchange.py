@@ -56,6 +56,8 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             str(out["trc"]),
             "--c3d",
             str(out["c3d"]),
+            "--frame",
+            "camera",  # the two sensors are not calibrated: no common floor to stand on
             "--json",
         ],
     )
@@ -131,7 +133,9 @@ def test_mcap_channels_and_drawings(exported: dict) -> None:
         ]
     for schema, message in messages[::97]:  # every channel's messages meet its JSON Schema
         jsonschema.validate(message, schema)
-    (_, row), (_, scene) = messages[:2]  # source a's first row and its drawing
+    n_tf = counts[topics["/kinlog/tf"].id]
+    assert n_tf == 3  # sources a and b, and the global frame
+    (_, row), (_, scene) = messages[n_tf : n_tf + 2]  # source a's first row and its drawing
     assert row["joints"] == list(KINECT_V2.joints) and len(row["positions"]) == 25
     entity = scene["entities"][0]
     assert entity["id"] == f"a/{row['body_id']}" and entity["frame_id"] == "kinlog_world"
@@ -154,6 +158,7 @@ def test_c3d_round_trip(exported: dict) -> None:
     joints = list(KINECT_V2.joints)
     labels = [*joints, *(f"{s}:{j}" for s in ("a", "b") for j in joints)]
     assert list(reader.meta.skeleton.joints) == labels and reader.meta.rate_hz == 30.0
+    assert reader.meta.coordinates == "kinect_v2_camera"  # --frame camera, named in KINLOG:
     with ArrowReader(exported["fused"]) as fused_reader:
         fused = fused_reader.read_all()
     got, want = positions_array(table)[:, :25], positions_array(fused)
@@ -179,7 +184,9 @@ def opensim_tokens(line: str) -> list[str]:
 
 def test_trc_reads_like_opensim(exported: dict) -> None:
     lines = exported["trc"].read_text().split("\n")
-    assert lines[0] == "PathFileType\t4\t(X/Y/Z)\tout.trc"
+    first = opensim_tokens(lines[0])
+    assert first[:4] == ["PathFileType", "4", "(X/Y/Z)", "out.trc"]
+    assert first[4].startswith("kinlog frame kinect_v2_camera: camera frame") and len(first) == 5
     keys, values = opensim_tokens(lines[1]), opensim_tokens(lines[2])
     meta = dict(zip(keys, values, strict=True))
     n_markers = 75
