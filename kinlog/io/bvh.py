@@ -338,7 +338,7 @@ def _write_bvh(path: Path, skeleton: BvhSkeleton, root_cm: np.ndarray, angles: n
     try:
         with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(skeleton.hierarchy_text())
-            fh.write(f"MOTION\nFrames: {n}\nFrame Time: {1.0 / rate_hz:.9f}\n")
+            fh.write(f"MOTION\nFrames: {n}\nFrame Time: {1.0 / rate_hz:.12f}\n")
             for start in range(0, n, 1024):
                 rows = np.char.mod("%.6f", values[start : start + 1024])
                 fh.writelines(" ".join(row) + "\n" for row in rows.tolist())
