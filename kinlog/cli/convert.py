@@ -19,6 +19,7 @@ if TYPE_CHECKING:
     import pyarrow as pa
 
     from converters.base import ConversionReport, SkeletonReader
+    from kinlog.io.select import RowSelection
     from kinlog.io.summary import StreamSummary
 
 FORMATS_HELP = (
@@ -51,11 +52,16 @@ OrientationsOption = Annotated[
 ]
 
 
-def tracked_batches(reader: SkeletonReader, summary: StreamSummary) -> Iterator[pa.RecordBatch]:
-    """The reader's batches, folded into ``summary`` and shown on a progress bar (bytes)."""
+def tracked_batches(
+    reader: SkeletonReader, summary: StreamSummary, selection: RowSelection | None = None
+) -> Iterator[pa.RecordBatch]:
+    """The reader's batches (only the rows ``selection`` keeps), folded into ``summary`` and
+    shown on a progress bar (bytes)."""
     total = reader.path.stat().st_size if reader.path.is_file() else 0
+    batches = reader.batches() if selection is None else selection.apply(reader.batches(),
+                                                                        reader.report)  # fmt: skip
     with progress(f"reading {reader.path.name}", total, unit="bytes") as update:
-        for batch in reader.batches():
+        for batch in batches:
             summary.add(batch)
             update(reader.position())
             yield batch
@@ -72,18 +78,37 @@ def convert_command(
     topic: TopicOption = None,
     mapping: MappingOption = None,
     fixed_frame: FixedFrameOption = None,
+    start: Annotated[
+        str | None,
+        typer.Option(
+            help="Keep rows from here: seconds from the first timestamp, or NNNns absolute."
+        ),
+    ] = None,
+    end: Annotated[
+        str | None,
+        typer.Option(help="Keep rows before here (same units as --start)."),
+    ] = None,
+    body: Annotated[int | None, typer.Option(help="Keep only this body id.")] = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Convert a capture file into kinlog's Arrow schema (written atomically)."""
     from converters.arrow_file import write_arrow
     from converters.registry import open_reader
+    from kinlog.io.select import RowSelection, parse_time
     from kinlog.io.summary import StreamSummary
 
+    selection = RowSelection(
+        None if start is None else parse_time(start, "--start"),
+        None if end is None else parse_time(end, "--end"),
+        body,
+    )
     options = {"orientations": orientations, "units": units, "topic": topic,
                "mapping": mapping, "fixed_frame": fixed_frame}  # fmt: skip
     with open_reader(input, format, source, **options) as reader:
         summary = StreamSummary(source or input.stem, reader.meta)
-        report = write_arrow(output, reader.schema, tracked_batches(reader, summary),
+        if selection.active:
+            reader.report.notes.append(selection.note())
+        report = write_arrow(output, reader.schema, tracked_batches(reader, summary, selection),
                              reader.report)  # fmt: skip
     print_summaries([(summary, report)], json_out)
     if not json_out:

@@ -54,6 +54,10 @@ def session_create(
         Path | None, typer.Option(help="Known extrinsics, TOML or JSON: {sensor: 4x4}.")
     ] = None,
     name: Annotated[str | None, typer.Option(help="Session name (default: folder).")] = None,
+    orientations: Annotated[
+        list[str] | None,
+        typer.Option(help="Azure CSV: a source's orientation file, NAME=FILE (repeat)."),
+    ] = None,
 ) -> None:
     """Convert capture files into a session directory with its session.toml."""
     from kinlog.session.directory import create_session
@@ -65,11 +69,59 @@ def session_create(
         reference,
         calibration,
         name,
+        orientations=dict(named(orientations or [], "--orientations")),
     )
     say(
         f"created session {session.manifest.name} in {directory} with "
         f"{len(session.manifest.sources)} sources"
     )
+
+
+@session_app.command("add")
+@reports_errors
+def session_add(
+    directory: Annotated[Path, typer.Argument(help="Session directory.")],
+    kinect: Annotated[str | None, typer.Option(help="A Kinect source, NAME=FILE.")] = None,
+    azure: Annotated[
+        str | None, typer.Option(help="An Azure Kinect source, NAME=FILE (checked to be one).")
+    ] = None,
+    mocap: Annotated[str | None, typer.Option(help="A mocap source, NAME=FILE.")] = None,
+    orientations: Annotated[
+        Path | None, typer.Option(help="Azure CSV: the source's orientation file.")
+    ] = None,
+) -> None:
+    """Add one source to an existing session (atomic: a failed add changes nothing)."""
+    from kinlog.session.edit import add_source
+
+    given = [(kind, value) for kind, value in (("kinect", kinect), ("azure", azure),
+                                               ("mocap", mocap)) if value]  # fmt: skip
+    if len(given) != 1:
+        raise KinlogError("give exactly one of --kinect, --azure or --mocap NAME=FILE")
+    kind, value = given[0]
+    ((name, path),) = named([value], f"--{kind}")
+    session = add_source(directory, name, path, kind, orientations)
+    spec = session.manifest.source(name)
+    say(f"added {spec.role} {name} ({spec.skeleton}) to {session.manifest.name}; "
+        + ("calibrate and sync it (kinlog calibrate, kinlog sync --estimate-offsets)"
+           if spec.role == "kinect" else "map its joints in session.toml (joint_map)"))  # fmt: skip
+
+
+@session_app.command("remove")
+@reports_errors
+def session_remove(
+    directory: Annotated[Path, typer.Argument(help="Session directory.")],
+    source: Annotated[str, typer.Argument(help="Name of the source to remove.")],
+    reference: Annotated[
+        str | None,
+        typer.Option(help="New reference Kinect, needed when removing the reference."),
+    ] = None,
+) -> None:
+    """Remove a source from a session: from session.toml, then its Arrow file."""
+    from kinlog.session.edit import remove_source
+
+    manifest = remove_source(directory, source, reference).manifest
+    say(f"removed {source} from {manifest.name}; {len(manifest.sources)} sources left, "
+        f"reference {manifest.reference}")  # fmt: skip
 
 
 @reports_errors

@@ -493,11 +493,14 @@ def create_session(
     reference: str | None = None,
     calibration: Path | None = None,
     name: str | None = None,
+    orientations: Mapping[str, Path] | None = None,
 ) -> Session:
     """Convert the inputs into a new session directory; all or nothing.
 
-    The directory is assembled under a temporary name beside the target and renamed at the
-    end, so a failed conversion leaves no half-made session.
+    ``orientations`` maps a source name to its orientation file (Azure Kinect CSV exports
+    keep orientations in a file of their own), merged at conversion. The directory is
+    assembled under a temporary name beside the target and renamed at the end, so a failed
+    conversion leaves no half-made session.
     """
     target = Path(directory)
     inputs = [(n, p, "kinect") for n, p in kinects] + [(n, p, "mocap") for n, p in mocap or []]
@@ -510,9 +513,15 @@ def create_session(
     if reference not in [n for n, _ in kinects]:
         raise KinlogError(f"--reference {reference!r} is not one of the --kinect names")
     extrinsics = load_calibration(calibration, names) if calibration else {}
+    orientations = dict(orientations or {})
+    unknown = sorted(set(orientations) - set(names))
+    if unknown:
+        raise KinlogError(
+            f"--orientations for unknown source {unknown[0]!r} (sources: {', '.join(names)})"
+        )
     with new_session_directory(target) as staging:
         specs = [
-            _convert_source(staging, n, p, role, extrinsics.get(n, np.eye(4)))
+            _convert_source(staging, n, p, role, extrinsics.get(n, np.eye(4)), orientations.get(n))
             for n, p, role in inputs
         ]
         Manifest(name or target.name, reference, tuple(specs)).save(staging)
@@ -542,9 +551,14 @@ def new_session_directory(target: Path) -> Iterator[Path]:
 
 
 def _convert_source(
-    folder: Path, name: str, path: Path, role: str, to_global: np.ndarray
+    folder: Path,
+    name: str,
+    path: Path,
+    role: str,
+    to_global: np.ndarray,
+    orientations: Path | None = None,
 ) -> SourceSpec:
-    with open_reader(path, source=name) as reader:
+    with open_reader(path, source=name, orientations=orientations) as reader:
         write_arrow(folder / f"{name}.arrow", reader.schema, reader.batches(), reader.report)
         skeleton = reader.meta.skeleton.name
     return SourceSpec(name, role, f"{name}.arrow", skeleton, to_global)  # type: ignore[arg-type]
