@@ -91,6 +91,32 @@ def test_trc_lab_frame_is_the_floor_frame_y_up(simulated: dict) -> None:
     assert np.nanpercentile(mm[:, FEET, 1], 2) == pytest.approx(0, abs=30)  # soles on the floor
 
 
+def test_trc_halpe26_marker_names(simulated: dict, tmp_path: Path) -> None:
+    """``--markers halpe26``: the fused joints Pose2Sim's HALPE_26 model knows under its
+    names (17 of them), the same values; the rest and the per-Kinect points unchanged."""
+    invoke("export", str(simulated["session"]), "--trc", str(tmp_path / "h.trc"),
+           "--markers", "halpe26")  # fmt: skip
+    _, names, mm = read_trc(tmp_path / "h.trc")
+    _, kinect_names, kinect_mm = read_trc(simulated["out.trc"])
+    pairs = {"Hip": "SpineBase", "RKnee": "KneeRight", "LBigToe": "FootLeft",
+             "Neck": "SpineShoulder", "LWrist": "WristLeft", "Head": "Head"}  # fmt: skip
+    for halpe, kinect in pairs.items():
+        np.testing.assert_array_equal(mm[:, names.index(halpe)],
+                                      kinect_mm[:, kinect_names.index(kinect)])  # fmt: skip
+    renamed = [n for n, k in zip(names, kinect_names, strict=True) if n != k]
+    assert len(renamed) == 17 and "HandTipLeft" in names  # 16 + KinectNeck; Head keeps its name
+    assert len(set(names)) == len(names)
+    np.testing.assert_array_equal(mm[:, names.index("KinectNeck")],
+                                  kinect_mm[:, kinect_names.index("Neck")])  # fmt: skip
+    assert names[25:] == kinect_names[25:]
+    assert (
+        "--markers must be one of"
+        in runner.invoke(
+            app, ["export", str(simulated["session"]), "--trc", "x.trc", "--markers", "coco"]
+        ).stderr
+    )
+
+
 def test_c3d_lab_frame_z_up_and_labelled_on_read_back(simulated: dict) -> None:
     with C3dReader(simulated["out.c3d"]) as reader:
         table = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)

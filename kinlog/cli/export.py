@@ -49,6 +49,13 @@ def export_command(
             "camera: the reference sensor's frame."
         ),
     ] = "lab",
+    markers: Annotated[
+        str,
+        typer.Option(
+            help="TRC/C3D names of the fused joints: kinect (the SDK's) or halpe26 "
+            "(Pose2Sim's HALPE_26 markers where a Kinect joint has one)."
+        ),
+    ] = "kinect",
     method: MethodOption = None,
     config: ConfigOption = None,
     preset: PresetAlias = None,
@@ -58,7 +65,7 @@ def export_command(
     from kinlog.io.bvh import export_bvh
     from kinlog.io.export import export_parquet
     from kinlog.io.frames import FRAMES
-    from kinlog.io.interchange import export_c3d, export_mcap, export_trc
+    from kinlog.io.interchange import MARKER_SETS, export_c3d, export_mcap, export_trc
     from kinlog.io.ros2 import export_ros2
     from kinlog.session.directory import open_session
 
@@ -71,6 +78,8 @@ def export_command(
         )
     if frame not in FRAMES:
         raise KinlogError(f"--frame must be one of {', '.join(FRAMES)}, not {frame!r}")
+    if markers not in MARKER_SETS:
+        raise KinlogError(f"--markers must be one of {', '.join(MARKER_SETS)}, not {markers!r}")
     name = chosen_method(method, preset)
     fusion = fusion_config(config)
     session = open_session(session_dir)
@@ -79,7 +88,8 @@ def export_command(
         doc["parquet"] = export_parquet(session, parquet, name, fusion)
     for kind, (path, export) in targets.items():
         if path is not None:
-            doc[kind] = export(session, path, name, fusion, frame=frame)
+            extra = {"markers": markers} if kind in ("trc", "c3d") else {}
+            doc[kind] = export(session, path, name, fusion, frame=frame, **extra)
     if json_out:
         emit_json(doc)
     else:

@@ -45,6 +45,7 @@ from converters.kinlog_mcap import (
     McapStream,
     z_up,
 )
+from converters.skeletons import AZURE_TO_KINECT_V2, KINECT_V2
 from converters.trc import TrcWriter
 from fusion import FusionConfig
 from kinlog.errors import KinlogError
@@ -175,10 +176,42 @@ def export_mcap(
     }
 
 
-def grid_labels(session: Session) -> list[str]:
-    """Point labels of the TRC and C3D exports: fused joints, then ``<kinect>:<joint>``."""
+MARKER_SETS = ("kinect", "halpe26")
+"""Names of the fused points in TRC and C3D: the Kinect SDK's joint names, or Pose2Sim's."""
+HALPE26_FROM_KINECT_V2: dict[str, str] = {
+    "Hip": "SpineBase", "RHip": "HipRight", "RKnee": "KneeRight", "RAnkle": "AnkleRight",
+    "RBigToe": "FootRight", "LHip": "HipLeft", "LKnee": "KneeLeft", "LAnkle": "AnkleLeft",
+    "LBigToe": "FootLeft", "Neck": "SpineShoulder", "Head": "Head",
+    "RShoulder": "ShoulderRight", "RElbow": "ElbowRight", "RWrist": "WristRight",
+    "LShoulder": "ShoulderLeft", "LElbow": "ElbowLeft", "LWrist": "WristLeft",
+}  # fmt: skip
+"""Pose2Sim's HALPE_26 marker (``Model_Pose2Sim_Halpe26.osim`` and its IK setup) fed by each
+Kinect v2 joint. OpenSim ships no Kinect model and Pose2Sim has no Kinect skeleton, so this is
+the nearest one: 17 of the 26 markers. Approximations: HALPE's Neck (between the shoulders)
+is Kinect's SpineShoulder, its Head (top of the head) Kinect's Head (the head's centre, a few
+cm lower), its BigToe Kinect's Foot (the forefoot); Nose, SmallToe and Heel have no Kinect
+joint and are absent. Joints without a HALPE marker keep their Kinect names, except Kinect's
+own Neck (HALPE's Neck is SpineShoulder), which becomes ``KinectNeck``."""
+
+
+def grid_labels(session: Session, markers: str = "kinect") -> list[str]:
+    """Point labels of the TRC and C3D exports: fused joints (under ``markers``' names, see
+    :data:`MARKER_SETS`), then ``<kinect>:<joint>`` under the Kinect names."""
+    if markers not in MARKER_SETS:
+        raise KinlogError(f"unknown marker set {markers!r}; give one of {', '.join(MARKER_SETS)}")
     joints = session.skeleton.joints
-    return [*joints, *(f"{s.name}:{j}" for s in session.manifest.kinects for j in joints)]
+    fused = list(joints)
+    if markers == "halpe26":
+        # the fused joint of each Kinect v2 name: itself, or its k4abt counterpart
+        to_fused = (
+            {v2: v2 for v2 in KINECT_V2.joints}
+            if session.skeleton.name == KINECT_V2.name
+            else dict(AZURE_TO_KINECT_V2)
+        )
+        rename = {to_fused[v2]: halpe for halpe, v2 in HALPE26_FROM_KINECT_V2.items()}
+        taken = set(rename.values())
+        fused = [rename.get(j, f"Kinect{j}" if j in taken else j) for j in joints]
+    return [*fused, *(f"{s.name}:{j}" for s in session.manifest.kinects for j in joints)]
 
 
 def _grid_points(
@@ -232,11 +265,12 @@ def export_trc(
     method: str = "default",
     config: FusionConfig | None = None,
     frame: str = "lab",
+    markers: str = "kinect",
 ) -> dict[str, object]:
     """Write the fusion grid (fused skeleton and Kinects) as an OpenSim TRC file, streaming,
     in ``frame`` (``lab``: y up on the floor; ``camera``: the global frame)."""
     plan = _grid_plan(session)
-    labels = grid_labels(session)
+    labels = grid_labels(session, markers)
     where = output_frame(session, frame, z_up=False)
     times_s = (plan.grid.times() - plan.grid.anchor_ns) / 1e9
     comment = f"kinlog frame {where.name}: {where.note}"
@@ -252,12 +286,13 @@ def export_c3d(
     method: str = "default",
     config: FusionConfig | None = None,
     frame: str = "lab",
+    markers: str = "kinect",
 ) -> dict[str, object]:
     """Write the fusion grid (fused skeleton and Kinects) as a C3D file in ``frame``
     (``lab``: z up on the floor; ``camera``: the global frame). ezc3d writes a whole file at
     once, so the grid's points are held in memory (24 bytes per point and frame)."""
     plan = _grid_plan(session)
-    labels = grid_labels(session)
+    labels = grid_labels(session, markers)
     where = output_frame(session, frame, z_up=True)
     points = np.concatenate(
         list(_chunks(_grid_points(session, method, config, plan, where), CHUNK))
