@@ -168,3 +168,23 @@ def test_bvh_round_trip_on_the_real_dual_azure(shared_data: Path, tmp_path: Path
     error = check_round_trip(doc, got, fused, floor.to_lab())
     # Measured: median 6.1 mm, p95 23 mm, max 76 mm.
     assert np.median(error) < 0.012 and np.percentile(error, 95) < 0.035
+
+
+def test_bvh_chunked_solve_writes_the_same_motion(
+    simulated: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Solving 7 frames at a time (angles unwrapped across chunks) writes the motion of one
+    whole-session solve."""
+    import kinlog.io.bvh as bvh_export
+
+    monkeypatch.setattr(bvh_export, "SOLVE_FRAMES", 7)
+    doc = bvh_export.export_bvh(open_session(simulated["session"]), tmp_path / "chunked.bvh")
+    assert doc["error_mm"] == pytest.approx(simulated["doc"]["error_mm"], abs=1e-9)
+
+    def motion(path: Path) -> np.ndarray:
+        text = path.read_text()
+        lines = text[text.index("Frame Time:") :].splitlines()[1:]
+        return np.array([[float(v) for v in line.split()] for line in lines])
+
+    np.testing.assert_allclose(motion(tmp_path / "chunked.bvh"), motion(simulated["path"]),
+                               atol=2e-6)  # fmt: skip

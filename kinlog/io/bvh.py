@@ -39,6 +39,7 @@ when the angles between them vary). ``export_bvh`` reports the read-back error i
 from __future__ import annotations
 
 import io
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,8 @@ from kinlog.session.directory import Session
 CM_PER_M = 100.0
 END_SITE_M = 0.05
 """Length of a leaf joint's End Site, m (BVH needs one; it carries no data)."""
+SOLVE_FRAMES = 2048
+"""Frames solved and written per chunk."""
 PROCRUSTES_ROUNDS = 4
 """Rounds of the mean-shape fit of a branch joint's children (it converges in two or three)."""
 DEFAULT_BONE_M = 0.1
@@ -302,10 +305,25 @@ def export_bvh(
             filled_points[:, j] = (
                 filled_points[:, parents[j]] + skeleton.offsets[j] if parents[j] >= 0 else 0.0
             )
-    root, local, fk = skeleton.solve(filled_points)
-    angles = np.stack([euler_zxy(local[:, j]) for j in range(len(order))], axis=1)  # (F, J, 3)
-    _write_bvh(path, skeleton, root * CM_PER_M, angles, rate_hz)
-    error = np.linalg.norm(fk - filled_points, axis=2)[np.isfinite(points).all(axis=2)] * 1000
+    errors: list[np.ndarray] = []
+
+    def motion() -> Iterator[np.ndarray]:
+        """The MOTION values a chunk of frames at a time (bounded memory: the rotations of a
+        chunk are 3.6 kB a frame), each chunk's angles unwrapped onto the previous one's."""
+        last: np.ndarray | None = None
+        for start in range(0, len(points), SOLVE_FRAMES):
+            chunk = slice(start, start + SOLVE_FRAMES)
+            root, local, fk = skeleton.solve(filled_points[chunk])
+            angles = np.stack([euler_zxy(local[:, j]) for j in range(len(order))], axis=1)
+            if last is not None:  # whole turns (360 deg) that bring it next to the last frame
+                angles -= 360.0 * np.round((angles[0] - last) / 360.0)
+            last = angles[-1]
+            seen = np.isfinite(points[chunk]).all(axis=2)
+            errors.append(np.linalg.norm(fk - filled_points[chunk], axis=2)[seen] * 1000)
+            yield np.concatenate([root * CM_PER_M, angles.reshape(len(root), -1)], axis=1)
+
+    _write_bvh(path, skeleton, motion(), len(points), rate_hz)
+    error = np.concatenate(errors)
     notes = [where.note]
     if never:
         notes.append(f"never observed, put at their rest offsets: {', '.join(never)}")
@@ -330,17 +348,16 @@ def export_bvh(
     }
 
 
-def _write_bvh(path: Path, skeleton: BvhSkeleton, root_cm: np.ndarray, angles: np.ndarray,
+def _write_bvh(path: Path, skeleton: BvhSkeleton, chunks: Iterable[np.ndarray], n_frames: int,
                rate_hz: float) -> None:  # fmt: skip
-    """HIERARCHY and MOTION, written atomically; a line per frame."""
-    n = len(root_cm)
-    values = np.concatenate([root_cm, angles.reshape(n, -1)], axis=1)
+    """HIERARCHY and MOTION (``chunks`` of (frames, channels) values), written atomically; a
+    line per frame."""
     try:
         with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(skeleton.hierarchy_text())
-            fh.write(f"MOTION\nFrames: {n}\nFrame Time: {1.0 / rate_hz:.12f}\n")
-            for start in range(0, n, 1024):
-                rows = np.char.mod("%.6f", values[start : start + 1024])
+            fh.write(f"MOTION\nFrames: {n_frames}\nFrame Time: {1.0 / rate_hz:.12f}\n")
+            for values in chunks:
+                rows = np.char.mod("%.6f", values)
                 fh.writelines(" ".join(row) + "\n" for row in rows.tolist())
     except OSError as err:
         raise ConversionError(path, f"cannot write: {err.strerror or err}") from err
