@@ -22,6 +22,7 @@ from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
 from kinlog.cli import app
 from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.motion import builtin_motion
+from kinlog.simulate.samples import wave_motion, write_azure_csv, write_kinect_csv
 from kinlog.simulate.writer import simulate_session
 
 runner = CliRunner()
@@ -263,3 +264,38 @@ def test_no_floor_falls_back_to_the_camera_turned_up(shared_data: Path, tmp_path
     assert first[4].startswith("kinlog frame camera_y_up: no floor found")
     # Kinect v2 camera (x left, y up, z forward) turned y up is itself
     np.testing.assert_allclose(np.array(doc["to_frame"]), np.eye(4), atol=1e-15)
+
+
+def test_ros2_bag_in_mcap_storage(simulated: dict, tmp_path: Path) -> None:
+    """``--ros2-storage mcap``: the same bag in MCAP storage (profile ros2), read back by
+    kinlog's reader to the same table as the sqlite3 one."""
+    doc = invoke("export", str(simulated["session"]), "--ros2", str(tmp_path / "bag"),
+                 "--ros2-storage", "mcap")["ros2"]  # fmt: skip
+    assert doc["storage"] == "mcap" and (tmp_path / "bag" / "bag.mcap").is_file()
+    tables = []
+    for bag in (tmp_path / "bag", simulated["bag"]):
+        with open_reader(bag) as reader:
+            tables.append(pa.Table.from_batches(list(reader.batches()), schema=reader.schema))
+    assert tables[0]["timestamp_ns"].equals(tables[1]["timestamp_ns"])
+    assert tables[0]["tracking_state"].equals(tables[1]["tracking_state"])
+    np.testing.assert_array_equal(positions_array(tables[0]), positions_array(tables[1]))
+
+
+def test_uncalibrated_session_stands_on_the_reference_floor(tmp_path: Path) -> None:
+    """Two sensors with no calibration (a Kinect v2, y up, and an Azure, y down, both identity
+    in the manifest): their frames disagree, so the lab floor comes from the reference alone
+    and its up is the Kinect v2 camera's +y."""
+    motion = wave_motion(40)
+    write_kinect_csv(tmp_path / "a.csv", motion, start_ticks=22_002_000)  # clocks aligned
+    write_azure_csv(tmp_path / "b.csv", motion)
+    create_session(tmp_path / "s", [("a", tmp_path / "a.csv"), ("b", tmp_path / "b.csv")])
+    doc = invoke("export", str(tmp_path / "s"), "--trc", str(tmp_path / "o.trc"))["trc"]
+    assert doc["on_floor"] and doc["frame_note"].endswith("reference Kinect (not calibrated)")
+    to_lab = np.array(doc["to_frame"])
+    assert to_lab[1, :3] @ [0.0, 1.0, 0.0] > 0.99  # lab y = the reference camera's up
+    session = open_session(tmp_path / "s")
+    view = session.sensors()[session.reference_index]
+    points, states = view.gather(np.arange(view.table.num_rows))
+    feet = [KINECT_V2.index(j) for j in ("FootLeft", "FootRight", "AnkleLeft", "AnkleRight")]
+    heights = in_lab(points[:, feet], to_lab)[..., 1][states[:, feet] == 2]
+    assert np.percentile(heights, 2) == pytest.approx(0, abs=1e-9)  # the floor's percentile

@@ -42,6 +42,9 @@ def export_command(
         Path | None,
         typer.Option(help="ROS 2 bag folder: tf2_msgs/TFMessage and a MarkerArray per frame."),
     ] = None,
+    ros2_storage: Annotated[
+        str, typer.Option(help="ROS 2 bag storage: sqlite3 (.db3) or mcap.")
+    ] = "sqlite3",
     frame: Annotated[
         str,
         typer.Option(
@@ -88,7 +91,10 @@ def export_command(
         doc["parquet"] = export_parquet(session, parquet, name, fusion)
     for kind, (path, export) in targets.items():
         if path is not None:
-            extra = {"markers": markers} if kind in ("trc", "c3d") else {}
+            extra: dict[str, str] = (
+                {"markers": markers} if kind in ("trc", "c3d")
+                else {"storage": ros2_storage} if kind == "ros2" else {}
+            )  # fmt: skip
             doc[kind] = export(session, path, name, fusion, frame=frame, **extra)
     if json_out:
         emit_json(doc)

@@ -7,7 +7,9 @@ global frame into the frame an export asked for, with the name it is written und
 
 - ``lab``: the floor kinlog estimates from the skeletons (``Session.floor()``, see
   ``kinlog.session.floor``): ``lab_y_up`` or ``lab_z_up``, origin on the floor under where
-  the subject stood. Where no floor can be estimated (no frames with head and both feet
+  the subject stood. In a session whose Kinects are not calibrated (no ``to_global`` set)
+  their frames do not agree, so the floor comes from the reference Kinect alone (whose frame
+  is the global one). Where no floor can be estimated (no frames with head and both feet
   tracked), the reference camera's frame turned so that its convention's up axis is up
   (``camera_y_up`` / ``camera_z_up``, origin at the camera), and a note says so.
 - ``camera``: the session's global frame as it is (the reference sensor's axes, named by its
@@ -21,8 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from converters.kinlog_mcap import z_up as z_up_rotation
+from converters.schema import TRACKED
 from kinlog.errors import KinlogError
-from kinlog.session.directory import Session
+from kinlog.session.directory import FLOOR_ROWS, Session
+from kinlog.session.floor import Floor, estimate_floor
 
 FRAMES = ("lab", "camera")
 
@@ -51,6 +55,16 @@ class OutputFrame:
                 "to_frame": self.transform.tolist()}  # fmt: skip
 
 
+def reference_floor(session: Session) -> Floor | None:
+    """The floor under the reference Kinect's skeletons alone (evenly sampled rows, as
+    ``Session.floor`` samples every sensor): for sessions whose sensors are not calibrated."""
+    view = session.sensors()[session.reference_index]
+    n = view.table.num_rows
+    rows = np.unique(np.linspace(0, n - 1, min(n, FLOOR_ROWS)).astype(np.int64))
+    points, states = view.gather(rows)
+    return estimate_floor(points, states == TRACKED, session.skeleton)
+
+
 def output_frame(session: Session, frame: str = "lab", z_up: bool = False) -> OutputFrame:
     """The frame ``frame`` (``lab`` or ``camera``) of ``session``, y up or (``z_up``) z up."""
     if frame not in FRAMES:
@@ -60,11 +74,12 @@ def output_frame(session: Session, frame: str = "lab", z_up: bool = False) -> Ou
         return OutputFrame(np.eye(4), camera, False,
                            f"camera frame: the reference sensor's axes ({camera})")  # fmt: skip
     axis = "z" if z_up else "y"
-    floor = session.floor()
+    floor = session.floor() if session.calibrated else reference_floor(session)
     if floor is not None:
+        whose = "skeletons" if session.calibrated else "reference Kinect (not calibrated)"
         return OutputFrame(floor.to_lab(z_up), f"lab_{axis}_up", True,
                            f"lab frame: {axis} up, origin on the floor estimated from the "
-                           "skeletons")  # fmt: skip
+                           f"{whose}")  # fmt: skip
     rotation = z_up_rotation(camera)
     if not z_up:
         rotation = _Z_UP_TO_Y_UP @ rotation

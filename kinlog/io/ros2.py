@@ -1,8 +1,8 @@
 """The fused skeleton as a ROS 2 bag, for RViz, Foxglove and ``ros2 bag play``.
 
 ``export_ros2`` writes a bag folder the way ``ros2 bag record`` does (``metadata.yaml`` and
-one sqlite3 ``.db3`` storage file, through rosbags' writer, ROS 2 Humble message
-definitions), holding:
+one storage file: sqlite3 ``.db3``, or ``.mcap`` with ``storage="mcap"``; through rosbags'
+writer, ROS 2 Humble message definitions), holding:
 
 - ``/tf_static`` (``tf2_msgs/msg/TFMessage``): one message at the session's start with the
   pose of every source's sensor frame (named after the source) and of the session's global
@@ -11,11 +11,11 @@ definitions), holding:
   grid frame, one SPHERE marker per fused joint with a position, in ``kinlog_world``, header
   stamp = the grid time on the session clock. Marker ids follow the Azure Kinect ROS
   driver's convention that kinlog's own ROS reader expects: ``id = body_id * 100 + k4abt
-  joint index`` (:data:`converters.rosbag.AZURE_ID_STRIDE`); a Kinect v2 fused skeleton's
-  joints take the index of their k4abt counterpart (``AZURE_TO_KINECT_V2``), so the bag reads
-  back as an ``azure_kinect`` stream whose mapped joints are the fused ones. The fused
-  body is body 0; namespace ``kinlog/fused``; a joint never observed has no marker (read back:
-  not tracked). Orientation is the identity (the fused stream has none).
+  joint index`` (:data:`AZURE_ID_STRIDE`, as ``converters.rosbag`` reads it); a Kinect v2
+  fused skeleton's joints take the index of their k4abt counterpart (``AZURE_TO_KINECT_V2``),
+  so the bag reads back as an ``azure_kinect`` stream whose mapped joints are the fused ones.
+  The fused body is body 0; namespace ``kinlog/fused``; a joint never observed has no marker
+  (read back: not tracked). Orientation is the identity (the fused stream has none).
 
 The world frame is the lab frame on the floor with z up, as ROS wants (``frame="camera"``:
 the global frame turned z up by the reference's convention); kinlog's reader marks a
@@ -39,7 +39,6 @@ from rosbags.typesys.store import Typestore
 
 from converters.errors import ConversionError
 from converters.kinlog_mcap import SCENE_FRAME, quaternion_xyzw
-from converters.rosbag import AZURE_ID_STRIDE
 from converters.skeletons import AZURE_KINECT, AZURE_TO_KINECT_V2, KINECT_V2
 from fusion import FusionConfig
 from kinlog.errors import KinlogError
@@ -47,12 +46,16 @@ from kinlog.io.frames import output_frame
 from kinlog.io.interchange import GLOBAL_FRAME, scene_transforms, session_start_ns
 from kinlog.session.directory import Session
 
+STORAGES = ("sqlite3", "mcap")
 TF_STATIC = "/tf_static"
 MARKER_TOPIC = "/kinlog/fused/markers"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
 MARKER_NS = "kinlog/fused"
 FUSED_BODY = 0
+AZURE_ID_STRIDE = 100
+"""Marker id = body id * 100 + joint index: the Azure Kinect ROS driver's convention, which
+``converters.rosbag`` reads (tests/test_export_lab.py reads the export back through it)."""
 _SPHERE, _ADD = 2, 0
 _SPHERE_M = 0.05
 _LIFETIME_NS = 200_000_000
@@ -146,10 +149,14 @@ def export_ros2(
     method: str = "default",
     config: FusionConfig | None = None,
     frame: str = "lab",
+    storage: str = "sqlite3",
 ) -> dict[str, object]:
     """Write the fused skeleton of ``method`` and the sensors' frames as a ROS 2 bag folder
-    ``path`` (see the module docstring); the folder appears whole or not at all."""
+    ``path`` (see the module docstring), ``storage`` ``sqlite3`` (``.db3``, the ROS 2
+    default) or ``mcap``; the folder appears whole or not at all."""
     path = Path(path)
+    if storage not in STORAGES:
+        raise KinlogError(f"unknown ROS 2 storage {storage!r}; give one of {', '.join(STORAGES)}")
     if path.exists():
         raise KinlogError(f"{path}: exists; a ROS 2 bag is a new folder (as ros2 bag record)")
     where = output_frame(session, frame, z_up=True)
@@ -163,7 +170,8 @@ def export_ros2(
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         bag = staging / path.name
-        with Writer(bag, version=9, storage_plugin=StoragePlugin.SQLITE3) as writer:
+        plugin = StoragePlugin[storage.upper()]
+        with Writer(bag, version=9, storage_plugin=plugin) as writer:
             tf = writer.add_connection(TF_STATIC, TF_TYPE, typestore=store)
             markers = writer.add_connection(MARKER_TOPIC, MARKER_ARRAY_TYPE, typestore=store)
             writer.write(tf, max(start, 0),
@@ -183,6 +191,7 @@ def export_ros2(
         "path": str(path),
         "topics": {TF_STATIC: 1, MARKER_TOPIC: frames},
         "frames": frames,
+        "storage": storage,
         "marker_ids": "body * 100 + k4abt joint index",
         "transforms": list(poses),
         **where.to_dict(),
