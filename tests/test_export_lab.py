@@ -299,3 +299,23 @@ def test_uncalibrated_session_stands_on_the_reference_floor(tmp_path: Path) -> N
     feet = [KINECT_V2.index(j) for j in ("FootLeft", "FootRight", "AnkleLeft", "AnkleRight")]
     heights = in_lab(points[:, feet], to_lab)[..., 1][states[:, feet] == 2]
     assert np.percentile(heights, 2) == pytest.approx(0, abs=1e-9)  # the floor's percentile
+
+
+def test_ros2_tf_static_equals_the_mcap_transforms(simulated: dict) -> None:
+    """The bag's /tf_static and the MCAP's FrameTransforms put every frame in the same place."""
+    with open(simulated["out.mcap"], "rb") as fh:
+        mcap = {doc["child_frame_id"]: doc for doc in (
+            json.loads(m.data) for _, c, m in make_reader(fh).iter_messages()
+            if c.topic == "/kinlog/tf")}  # fmt: skip
+    with AnyReader([simulated["bag"]]) as reader:
+        (tf,) = [reader.deserialize(raw, c.msgtype)
+                 for c, _, raw in reader.messages() if c.topic == "/tf_static"]  # fmt: skip
+    assert [t.child_frame_id for t in tf.transforms] == list(mcap)
+    for t in tf.transforms:
+        assert t.header.frame_id == "kinlog_world"
+        want = mcap[t.child_frame_id]
+        got = t.transform
+        assert (got.translation.x, got.translation.y, got.translation.z) == tuple(
+            want["translation"][a] for a in "xyz")  # fmt: skip
+        assert (got.rotation.x, got.rotation.y, got.rotation.z, got.rotation.w) == tuple(
+            want["rotation"][a] for a in "xyzw")  # fmt: skip
