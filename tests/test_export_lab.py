@@ -319,3 +319,27 @@ def test_ros2_tf_static_equals_the_mcap_transforms(simulated: dict) -> None:
             want["translation"][a] for a in "xyz")  # fmt: skip
         assert (got.rotation.x, got.rotation.y, got.rotation.z, got.rotation.w) == tuple(
             want["rotation"][a] for a in "xyzw")  # fmt: skip
+
+
+def test_ros2_of_a_real_azure_session(shared_data: Path, tmp_path: Path) -> None:
+    """An Azure-only session fuses in k4abt: the markers' joint index is the joint's own,
+    and kinlog's reader gives back all 32 joints of the fused skeleton, in the lab frame."""
+    csv = shared_data / "azure-dual" / "set01_master_positions_3d.csv"
+    create_session(tmp_path / "s", [("master", csv)])
+    invoke("export", str(tmp_path / "s"), "--ros2", str(tmp_path / "bag"))
+    result = runner.invoke(app, ["fuse", str(tmp_path / "s"), "-o", str(tmp_path / "f.arrow"),
+                                 "--no-diagnostics"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    with ArrowReader(tmp_path / "f.arrow") as reader:
+        fused = positions_array(reader.read_all()).astype(float)
+    floor = open_session(tmp_path / "s").floor()
+    assert floor is not None
+    with open_reader(tmp_path / "bag") as reader:
+        table = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+    assert reader.meta.skeleton.name == "azure_kinect" and table.num_rows == len(fused) == 862
+    want = in_lab(fused, floor.to_lab(z_up=True))
+    got = positions_array(table).astype(float)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], atol=F32)
+    head, feet = AZURE_KINECT.index("HEAD"), AZURE_KINECT.index("FOOT_LEFT")
+    assert np.median(got[:, head, 2] - got[:, feet, 2]) > 1.0  # z up, upright
