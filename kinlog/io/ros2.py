@@ -25,6 +25,7 @@ clock are clamped to 0 (ROS times are unsigned), as in the MCAP export.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -122,25 +123,40 @@ def tf_message(store: Typestore, poses: dict[str, np.ndarray], t_ns: int) -> Any
     return message(store, TF_TYPE, transforms=transforms)
 
 
-def marker_array(
-    store: Typestore, t_ns: int, points: np.ndarray, indices: np.ndarray, body: int = FUSED_BODY
-) -> Any:
-    """A MarkerArray of one body: a SPHERE per joint of ``points`` (J, 3) that is finite,
-    id = body * 100 + its k4abt index (``indices``)."""
-    header = _header(store, t_ns, SCENE_FRAME)
-    scale = message(store, "geometry_msgs/msg/Vector3", x=_SPHERE_M, y=_SPHERE_M, z=_SPHERE_M)
-    color = message(store, "std_msgs/msg/ColorRGBA", r=0.12, g=0.47, b=0.71, a=1.0)
-    lifetime = message(store, "builtin_interfaces/msg/Duration", sec=0, nanosec=_LIFETIME_NS)
-    identity = message(store, "geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)
-    markers = []
-    for j in np.flatnonzero(np.isfinite(points).all(axis=1)):
-        pose = message(store, "geometry_msgs/msg/Pose", orientation=identity,
-                       position=_xyz(store, "geometry_msgs/msg/Point", points[j]))  # fmt: skip
-        markers.append(message(store, "visualization_msgs/msg/Marker", header=header,
-                               ns=MARKER_NS, id=int(body * AZURE_ID_STRIDE + indices[j]),
-                               type=_SPHERE, action=_ADD, pose=pose, scale=scale, color=color,
-                               lifetime=lifetime))  # fmt: skip
-    return message(store, MARKER_ARRAY_TYPE, markers=markers)
+class MarkerArrays:
+    """Builds the MarkerArray of each frame from one template marker (every field but the
+    header, id and pose filled once: building a Marker's defaults costs far more than
+    replacing three fields)."""
+
+    def __init__(self, store: Typestore, indices: np.ndarray, body: int = FUSED_BODY) -> None:
+        self.store, self.indices, self.body = store, indices, body
+        scale = message(store, "geometry_msgs/msg/Vector3", x=_SPHERE_M, y=_SPHERE_M, z=_SPHERE_M)
+        color = message(store, "std_msgs/msg/ColorRGBA", r=0.12, g=0.47, b=0.71, a=1.0)
+        lifetime = message(store, "builtin_interfaces/msg/Duration", sec=0, nanosec=_LIFETIME_NS)
+        self.template = message(store, "visualization_msgs/msg/Marker", ns=MARKER_NS,
+                                type=_SPHERE, action=_ADD, scale=scale, color=color,
+                                lifetime=lifetime)  # fmt: skip
+        self.identity = message(store, "geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0)
+        self.point = store.types["geometry_msgs/msg/Point"]
+        self.pose = store.types["geometry_msgs/msg/Pose"]
+        self.array = store.types[MARKER_ARRAY_TYPE]
+
+    def __call__(self, t_ns: int, points: np.ndarray) -> Any:
+        """A MarkerArray of one body: a SPHERE per joint of ``points`` (J, 3) that is finite,
+        id = body * 100 + its k4abt index."""
+        header = _header(self.store, t_ns, SCENE_FRAME)
+        markers = [
+            dataclasses.replace(
+                self.template,
+                header=header,
+                id=int(self.body * AZURE_ID_STRIDE + self.indices[j]),
+                pose=self.pose(position=self.point(x=float(points[j, 0]), y=float(points[j, 1]),
+                                                   z=float(points[j, 2])),
+                               orientation=self.identity),
+            )
+            for j in np.flatnonzero(np.isfinite(points).all(axis=1))
+        ]  # fmt: skip
+        return self.array(markers=markers)
 
 
 def export_ros2(
@@ -164,6 +180,7 @@ def export_ros2(
     world_from_global = poses[GLOBAL_FRAME]
     indices = k4abt_indices(session.skeleton.joints)
     store = get_typestore(Stores.ROS2_HUMBLE)
+    arrays = MarkerArrays(store, indices)
     start = session_start_ns(session)
     frames = 0
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -178,7 +195,7 @@ def export_ros2(
                          store.serialize_cdr(tf_message(store, poses, start), TF_TYPE))  # fmt: skip
             for _, result in session.fuse(method, config):
                 points = result.position @ world_from_global[:3, :3].T + world_from_global[:3, 3]
-                doc = marker_array(store, result.t_ns, points, indices)
+                doc = arrays(result.t_ns, points)
                 writer.write(markers, max(result.t_ns, 0),
                              store.serialize_cdr(doc, MARKER_ARRAY_TYPE))  # fmt: skip
                 frames += 1
