@@ -24,6 +24,7 @@ from converters.bvh import BvhReader
 from converters.schema import positions_array
 from converters.skeletons import KINECT_V2, joint_map
 from kinlog.cli import app
+from kinlog.io.bvh import DEFAULT_BONE_M
 from kinlog.session.calibration import calibrate_session
 from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.motion import builtin_motion
@@ -71,9 +72,12 @@ def check_round_trip(
         c, p = V2.index(child), V2.index(parent)
         bvh_length = np.linalg.norm(got[:, c] - got[:, p], axis=1)
         fused_length = np.linalg.norm(fused[:, c] - fused[:, p], axis=1)
-        # constant bone lengths, equal to the fused skeleton's median (to the file's 1e-8 m)
+        # constant bone lengths, equal to the fused skeleton's median (to the file's 1e-8 m),
+        # or the default length for a bone never seen
         assert np.ptp(bvh_length) < 1e-6, child
-        assert bvh_length[0] == pytest.approx(np.nanmedian(fused_length), abs=1e-6), child
+        seen = np.isfinite(fused_length)
+        median = np.median(fused_length[seen]) if seen.any() else DEFAULT_BONE_M
+        assert bvh_length[0] == pytest.approx(median, abs=1e-6), child
         if parent in ONE_CHILD:  # the exact chain bound
             seen = np.isfinite(fused_length)
             bound = error[seen, p] + np.abs(fused_length[seen] - bvh_length[seen])
@@ -188,3 +192,19 @@ def test_bvh_chunked_solve_writes_the_same_motion(
 
     np.testing.assert_allclose(motion(tmp_path / "chunked.bvh"), motion(simulated["path"]),
                                atol=2e-6)  # fmt: skip
+
+
+def test_bvh_never_observed_joint_sits_at_its_rest_offset(tmp_path: Path) -> None:
+    """A joint no sensor ever saw has no fused position at all: it is put at its rest offset
+    (DEFAULT_BONE_M along its T-pose direction) from its parent, and the notes name it."""
+    motion = wave_motion(20)
+    motion.tracking_state[:, :, KINECT_V2.index("ThumbRight")] = 0
+    write_kinect_csv(tmp_path / "k.csv", motion)
+    create_session(tmp_path / "s", [("k", tmp_path / "k.csv")])
+    doc, fused = export(tmp_path / "s", tmp_path / "o.bvh", "--frame", "camera")
+    assert np.isnan(fused[:, V2.index("ThumbRight")]).all()
+    assert any(n.endswith("rest offsets: ThumbRight") for n in doc["notes"])
+    _, got = read_back(tmp_path / "o.bvh")
+    bone = np.linalg.norm(got[:, V2.index("ThumbRight")] - got[:, V2.index("WristRight")], axis=1)
+    np.testing.assert_allclose(bone, DEFAULT_BONE_M, atol=1e-6)
+    check_round_trip(doc, got, fused, np.array(doc["to_frame"]))
