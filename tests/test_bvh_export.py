@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 from converters.arrow_file import ArrowReader
 from converters.bvh import BvhReader
 from converters.schema import positions_array
-from converters.skeletons import KINECT_V2, joint_map
+from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
 from kinlog.cli import app
 from kinlog.io.bvh import DEFAULT_BONE_M
 from kinlog.session.calibration import calibrate_session
@@ -208,3 +208,55 @@ def test_bvh_never_observed_joint_sits_at_its_rest_offset(tmp_path: Path) -> Non
     bone = np.linalg.norm(got[:, V2.index("ThumbRight")] - got[:, V2.index("WristRight")], axis=1)
     np.testing.assert_allclose(bone, DEFAULT_BONE_M, atol=1e-6)
     check_round_trip(doc, got, fused, np.array(doc["to_frame"]))
+
+
+def rotation_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(F,) angles (rad) between rotation matrices a and b (F, 3, 3)."""
+    cos = (np.einsum("fij,fij->f", a, b) - 1) / 2
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def test_bvh_twist_from_real_azure_orientations(shared_data: Path, tmp_path: Path) -> None:
+    """An Azure Kinect with its orientation export: the one-child joints whose k4abt
+    orientation follows their bone take its twist. Positions are those of the twist-free
+    export; the BVH joint's orientation keeps a near-constant offset from the sensor's."""
+    from converters.schema import orientations_array
+    from kinlog.io.bvh import export_bvh, quaternion_matrices
+
+    folder = shared_data / "azure-dual"
+    positions = folder / "set01_master_positions_3d.csv"
+    orientations = folder / "set01_master_orientations_3d.csv"
+    args = ["--kinect", f"m={positions}", "--orientations", f"m={orientations}"]
+    result = runner.invoke(app, ["session", "create", str(tmp_path / "s"), *args])
+    assert result.exit_code == 0, result.output
+    session = open_session(tmp_path / "s")
+    doc = export_bvh(session, tmp_path / "twist.bvh")
+    plain = export_bvh(session, tmp_path / "plain.bvh", twist=False)
+    assert {"ElbowLeft", "ElbowRight", "KneeLeft", "KneeRight"} <= set(
+        doc["twist_from_orientations"]
+    )
+    assert plain["twist_from_orientations"] == []
+    _, with_twist = read_back(tmp_path / "twist.bvh")
+    _, without = read_back(tmp_path / "plain.bvh")
+    np.testing.assert_allclose(with_twist, without, atol=2e-6)  # twist moves no joint
+    # the sensor's orientations in the lab frame, one grid frame per row (one Kinect)
+    _, table = session.source("m")
+    sensed = np.array(doc["to_frame"])[:3, :3] @ quaternion_matrices(orientations_array(table))
+    elbow = ["ElbowLeft", "ElbowRight"]
+    spread = {}
+    for name, path in (("twist", tmp_path / "twist.bvh"), ("plain", tmp_path / "plain.bvh")):
+        with BvhReader(path) as reader:
+            bvh = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+            names = list(reader.meta.skeleton.joints)
+        glob = quaternion_matrices(orientations_array(bvh))
+        for joint in elbow:
+            k4abt = {"ElbowLeft": "ELBOW_LEFT", "ElbowRight": "ELBOW_RIGHT"}[joint]
+            s = sensed[:, AZURE_KINECT.index(k4abt)]
+            g = glob[:, names.index(joint)]
+            ok = np.isfinite(s).all(axis=(1, 2))
+            offset = np.transpose(s[ok], (0, 2, 1)) @ g[ok]  # R_s^T G: constant if twist kept
+            u, _, vt = np.linalg.svd(offset.sum(axis=0))
+            mean = u @ vt
+            spread[name, joint] = np.degrees(np.median(rotation_angles(offset, mean[None])))
+    for joint in elbow:  # measured: 1.0 and 0.6 deg with the twist, 8.8 and 9.9 without
+        assert spread["twist", joint] < 3.0 < spread["plain", joint], spread

@@ -20,7 +20,13 @@ fused skeleton is positions only, with bone lengths that vary a little from fram
   child turns by the smallest rotation (no twist) that points its child's bone at the fused
   child; a joint with several children (SpineBase, SpineShoulder, the wrists) takes the
   rotation that best fits all its children's bones (Kabsch); a leaf keeps its parent's
-  orientation. Orientations from the sensors are not used: the fused stream has none.
+  orientation. A one-child joint's twist about its bone is not in the positions: where the
+  reference Kinect has joint orientations that follow the bone to the child (the Azure
+  Kinect's k4abt orientations do: x along the bone; checked on the data, joint by joint),
+  the joint starts from the sensed orientation (times a constant offset, their mean
+  difference from the twist-free solution) before it is swung onto its child, so the BVH
+  carries the sensor's twist and the positions do not change. Otherwise no twist (the
+  smallest rotation from the parent).
 - **Frame**: y up on the floor (``Session.floor()``, see ``kinlog.io.frames``); without a
   floor, the reference camera's frame turned y up, and the report's notes say so.
 - **Rate**: one BVH frame per fusion grid frame, ``Frame Time`` = 1 / grid rate.
@@ -47,17 +53,24 @@ import numpy as np
 from converters.arrow_file import atomic_path
 from converters.bvh import axis_rotation
 from converters.errors import ConversionError
+from converters.schema import orientations_array, take_rows
 from converters.skeletons import KINECT_V2, joint_map
 from fusion import FusionConfig
 from kinlog.errors import KinlogError
 from kinlog.io.frames import output_frame
 from kinlog.session.directory import Session
+from kinlog.session.sync import SyncPlan
 
 CM_PER_M = 100.0
 END_SITE_M = 0.05
 """Length of a leaf joint's End Site, m (BVH needs one; it carries no data)."""
 SOLVE_FRAMES = 2048
 """Frames solved and written per chunk."""
+TWIST_ALIGNMENT = 0.9
+"""|cos| of the angle between a sensed orientation axis and the joint's bone to its child in
+the median frame, above which the orientation is taken to follow that bone."""
+TWIST_MIN_FRAMES = 10
+"""Frames with a sensed orientation a joint needs before its twist is taken from them."""
 PROCRUSTES_ROUNDS = 4
 """Rounds of the mean-shape fit of a branch joint's children (it converges in two or three)."""
 DEFAULT_BONE_M = 0.1
@@ -208,9 +221,21 @@ class BvhSkeleton:
             shape = mean / np.linalg.norm(mean, axis=1, keepdims=True) * lengths
         return shape @ kabsch(shape, rest[None])[0].T
 
-    def solve(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def solve(
+        self,
+        points: np.ndarray,
+        sensed: np.ndarray | None = None,
+        twist: dict[int, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For ``points`` (F, J, 3) in tree order with no NaN: the root positions (F, 3), local
-        rotations (F, J, 3, 3) and the positions forward kinematics gives (F, J, 3)."""
+        rotations (F, J, 3, 3), the positions forward kinematics gives (F, J, 3) and the
+        global rotations (F, J, 3, 3).
+
+        ``sensed`` (F, J, 3, 3) are a sensor's joint orientations in the same frame (NaN where
+        none) and ``twist`` maps a one-child joint to the constant rotation C that turns its
+        sensed orientation into its BVH one: there the joint starts from ``sensed @ C``
+        (which carries the bone's twist) and is swung onto its child as usual, so the
+        positions are the same with or without it."""
         n = len(points)
         glob = np.empty((n, len(self.joints), 3, 3))
         local = np.empty_like(glob)
@@ -224,11 +249,15 @@ class BvhSkeleton:
                 glob[:, j] = base
             elif len(kids) == 1:
                 c = kids[0]
-                glob[:, j] = swing(base @ self.offsets[c], points[:, c] - fk[:, j]) @ base
+                start = np.array(base)
+                if sensed is not None and twist is not None and j in twist:
+                    have = np.isfinite(sensed[:, j]).all(axis=(1, 2))
+                    start[have] = sensed[have, j] @ twist[j]
+                glob[:, j] = swing(start @ self.offsets[c], points[:, c] - fk[:, j]) @ start
             else:
                 glob[:, j] = kabsch(self.offsets[kids], points[:, kids] - fk[:, j, None])
             local[:, j] = np.transpose(base, (0, 2, 1)) @ glob[:, j]
-        return fk[:, 0], local, fk
+        return fk[:, 0], local, fk, glob
 
     def hierarchy_text(self) -> str:
         """The HIERARCHY section, offsets in cm."""
@@ -271,15 +300,80 @@ def median_lengths(points: np.ndarray, joints: list[str], parents: list[int]) ->
 
 
 def _fused_kinect_v2(session: Session, method: str, config: FusionConfig | None,
-                     ) -> tuple[np.ndarray, float]:  # fmt: skip
+                     ) -> tuple[np.ndarray, SyncPlan]:  # fmt: skip
     """The fused positions (F, 25, 3) in the global frame, Kinect v2 joints in KINECT_V2
-    order (an Azure-only session's through the joint map), and the grid rate."""
+    order (an Azure-only session's through the joint map), and the sync plan."""
     plan = session.plan()
     if plan.grid.frames == 0:
         raise KinlogError(f"{session.directory}: no frames to export")
     columns = joint_map(session.skeleton, KINECT_V2)
     points = np.stack([r.position[columns] for _, r in session.fuse(method, config, plan)])
-    return points.astype(np.float64), plan.grid.rate_hz
+    return points.astype(np.float64), plan
+
+
+def quaternion_matrices(q: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices of unit quaternions (..., 4) in (w, x, y, z) order, as
+    kinlog stores orientations; NaN in, NaN out."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)  # fmt: skip
+
+
+def sensed_orientations(
+    session: Session, plan: SyncPlan, to_frame: np.ndarray, order: list[str]
+) -> np.ndarray | None:
+    """The reference Kinect's joint orientations on the grid as rotations (F, J, 3, 3) in the
+    export's frame (``to_frame`` @ its ``to_global``), joints in BVH ``order``; NaN where the
+    reference has no row or no orientation; None when its stream has no orientations."""
+    spec = session.manifest.source(session.manifest.reference)
+    meta, table = session.source(spec.name)
+    if "orientations" not in table.schema.names:
+        return None
+    rows = plan.rows[session.reference_index]
+    present = rows >= 0
+    source_of_fused = joint_map(meta.skeleton, session.skeleton)
+    columns = source_of_fused[joint_map(session.skeleton, KINECT_V2)]  # per Kinect v2 joint
+    columns = columns[[KINECT_V2.index(j) for j in order]]
+    quats = np.full((len(rows), len(order), 4), np.nan)
+    if present.any():
+        quats[present] = orientations_array(take_rows(table, rows[present]))[:, columns]
+    turn = to_frame[:3, :3] @ spec.to_global[:3, :3]
+    return turn @ quaternion_matrices(quats)
+
+
+def twist_offsets(
+    skeleton: BvhSkeleton, points: np.ndarray, sensed: np.ndarray
+) -> dict[int, np.ndarray]:
+    """For each one-child joint whose sensed orientation follows its bone to the child (one
+    of its axes within :data:`TWIST_ALIGNMENT` of the bone in the median frame, the k4abt
+    convention: x along the bone), the constant rotation C from the sensed orientation to the
+    swing-only BVH one (their chordal mean over the frames that have both), so the BVH
+    joint carries the sensor's twist. Joints whose orientation describes another bone (the
+    Kinect v2 SDK's: the bone from the parent) are left out."""
+    *_, glob = skeleton.solve(points)
+    out = {}
+    for j, kids in enumerate(skeleton.children):
+        if len(kids) != 1 or skeleton.parents[j] < 0:
+            continue
+        have = np.isfinite(sensed[:, j]).all(axis=(1, 2)) & np.isfinite(points[:, kids[0]]).all(
+            axis=1
+        )
+        if have.sum() < TWIST_MIN_FRAMES:
+            continue
+        bone = points[have, kids[0]] - points[have, j]
+        bone /= np.linalg.norm(bone, axis=1, keepdims=True)
+        alignment = np.abs(np.median(np.einsum("fia,fi->fa", sensed[have, j], bone), axis=0))
+        if alignment.max() < TWIST_ALIGNMENT:
+            continue
+        mean = np.einsum("fji,fjk->ik", sensed[have, j], glob[have, j])  # sum of R_s^T G
+        u, _, vt = np.linalg.svd(mean)
+        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        out[j] = u @ fix @ vt
+    return out
 
 
 def export_bvh(
@@ -288,10 +382,13 @@ def export_bvh(
     method: str = "default",
     config: FusionConfig | None = None,
     frame: str = "lab",
+    twist: bool = True,
 ) -> dict[str, object]:
     """Write the fused skeleton of ``method`` as a BVH file (see the module docstring);
-    returns the report ``kinlog export --json`` prints."""
-    points, rate_hz = _fused_kinect_v2(session, method, config)
+    returns the report ``kinlog export --json`` prints. ``twist``: take the bones' twist
+    from the reference Kinect's joint orientations where it has them."""
+    points, plan = _fused_kinect_v2(session, method, config)
+    rate_hz = plan.grid.rate_hz
     where = output_frame(session, frame, z_up=False)
     points = where.apply(points)
     order, parents = kinect_v2_tree()
@@ -305,6 +402,8 @@ def export_bvh(
             filled_points[:, j] = (
                 filled_points[:, parents[j]] + skeleton.offsets[j] if parents[j] >= 0 else 0.0
             )
+    sensed = sensed_orientations(session, plan, where.transform, order) if twist else None
+    offsets = {} if sensed is None else twist_offsets(skeleton, filled_points, sensed)
     errors: list[np.ndarray] = []
 
     def motion() -> Iterator[np.ndarray]:
@@ -313,7 +412,9 @@ def export_bvh(
         last: np.ndarray | None = None
         for start in range(0, len(points), SOLVE_FRAMES):
             chunk = slice(start, start + SOLVE_FRAMES)
-            root, local, fk = skeleton.solve(filled_points[chunk])
+            root, local, fk, _ = skeleton.solve(
+                filled_points[chunk], None if sensed is None else sensed[chunk], offsets
+            )
             angles = np.stack([euler_zxy(local[:, j]) for j in range(len(order))], axis=1)
             if last is not None:  # whole turns (360 deg) that bring it next to the last frame
                 angles -= 360.0 * np.round((angles[0] - last) / 360.0)
@@ -325,6 +426,9 @@ def export_bvh(
     _write_bvh(path, skeleton, motion(), len(points), rate_hz)
     error = np.concatenate(errors)
     notes = [where.note]
+    if offsets:
+        notes.append("twist from the reference Kinect's orientations: "
+                     + ", ".join(order[j] for j in sorted(offsets)))  # fmt: skip
     if never:
         notes.append(f"never observed, put at their rest offsets: {', '.join(never)}")
     if filled.any():
@@ -338,6 +442,7 @@ def export_bvh(
         "joints": order,
         "bone_lengths_m": {k: round(v, 6) for k, v in lengths.items()},
         "filled": {order[j]: int(n) for j, n in enumerate(filled) if n},
+        "twist_from_orientations": [order[j] for j in sorted(offsets)],
         "error_mm": {
             "median": float(np.median(error)) if error.size else 0.0,
             "p95": float(np.percentile(error, 95)) if error.size else 0.0,
