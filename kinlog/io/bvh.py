@@ -313,8 +313,9 @@ def _fused_kinect_v2(session: Session, method: str, config: FusionConfig | None,
 
 def quaternion_matrices(q: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices of unit quaternions (..., 4) in (w, x, y, z) order, as
-    kinlog stores orientations; NaN in, NaN out."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    kinlog stores orientations; NaN (or an all-zero quaternion) in, NaN out."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack([
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
