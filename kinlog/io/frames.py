@@ -25,12 +25,14 @@ import numpy as np
 from converters.kinlog_mcap import z_up as z_up_rotation
 from converters.schema import TRACKED
 from kinlog.errors import KinlogError
-from kinlog.session.directory import FLOOR_ROWS, Session
+from kinlog.session.directory import Session
 from kinlog.session.floor import Floor, estimate_floor
 
 FRAMES = ("lab", "camera")
 
 # z-up (x forward, y left, z up) -> y-up (x left, y up, z forward): a right-handed relabelling.
+REFERENCE_FLOOR_ROWS = 20_000
+"""Rows of the reference Kinect sampled (evenly) for its floor, as ``Session.floor`` does."""
 _Z_UP_TO_Y_UP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
 
@@ -60,7 +62,7 @@ def reference_floor(session: Session) -> Floor | None:
     ``Session.floor`` samples every sensor): for sessions whose sensors are not calibrated."""
     view = session.sensors()[session.reference_index]
     n = view.table.num_rows
-    rows = np.unique(np.linspace(0, n - 1, min(n, FLOOR_ROWS)).astype(np.int64))
+    rows = np.unique(np.linspace(0, n - 1, min(n, REFERENCE_FLOOR_ROWS)).astype(np.int64))
     points, states = view.gather(rows)
     return estimate_floor(points, states == TRACKED, session.skeleton)
 
