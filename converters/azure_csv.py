@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Unpack
 
 import numpy as np
 import pyarrow as pa
@@ -23,11 +24,13 @@ import pyarrow as pa
 from converters.base import (
     DEFAULT_BATCH_ROWS,
     ConversionReport,
+    ReaderOptions,
     RowTextReader,
     describe_file,
     integer_column,
     parse_numbers,
 )
+from converters.bounds import scaled_ns
 from converters.schema import (
     INFERRED,
     NOT_TRACKED,
@@ -81,6 +84,13 @@ def _column_index(
     missing = [n for n in ("timestamp", "body_idx") if n not in plain]
     missing += [f"{joint} ({s})" for j, joint in enumerate(AZURE_KINECT.joints)
                 for s in suffixes if (j, s) not in found]  # fmt: skip
+    if missing and suffixes == "cxyz" and all((j, "w") in found for j in range(_J)):
+        raise reader.error(
+            "this is an Azure Kinect orientation export (NAME (w)..(z) columns, no "
+            "positions): convert the positions CSV of the same device and pass this file "
+            "with --orientations",
+            1,
+        )
     if missing:
         shown = ", ".join(missing[:4]) + (" ..." if len(missing) > 4 else "")
         raise reader.error(f"header lacks {len(missing)} columns: {shown}", 1)
@@ -105,6 +115,9 @@ class _AzureRows(RowTextReader):
     def rows(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]]:
         """(timestamps in us, body ids, joint values (rows, J, len(suffixes)), line numbers)."""
         for lines, numbers in self.line_chunks():
+            self.drop_partial(lines, numbers)
+            if not lines:
+                continue
             values = parse_numbers(self, lines, numbers.__getitem__, self.n_fields, self.sep)
             ts = integer_column(self, values[:, self.ts_col], numbers, "timestamp")
             body = integer_column(self, values[:, self.body_col], numbers, "body_idx")
@@ -124,8 +137,9 @@ class AzureCsvReader(_AzureRows):
         source: str | None = None,
         batch_rows: int = DEFAULT_BATCH_ROWS,
         orientations: str | Path | None = None,
+        **options: Unpack[ReaderOptions],
     ) -> None:
-        super().__init__(path, source, batch_rows)
+        super().__init__(path, source, batch_rows, **options)
         self.orientations_path = None if orientations is None else Path(orientations)
 
     def _open(self) -> None:
@@ -135,10 +149,14 @@ class AzureCsvReader(_AzureRows):
             self.meta, orientations=self.orientations_path is not None, extra=EXTRA_TYPE
         )
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
+    def _batches(self) -> Iterator[pa.RecordBatch]:
         """Batches in file order. With an orientation file timestamps must not go backwards
         (the streaming merge needs order); alone, out-of-order rows are kept for sync to sort."""
-        merge = None if self.orientations_path is None else _Merge(self.orientations_path)
+        merge = (
+            None
+            if self.orientations_path is None
+            else _Merge(self.orientations_path, self.allow_truncated)
+        )
         last = None
         try:
             for ts, body, joints, numbers in self.rows():
@@ -163,7 +181,9 @@ class AzureCsvReader(_AzureRows):
             self.schema,
             self.source,
             frame=self.frame_numbers(ts),
-            device_timestamp_ns=ts * 1000,
+            device_timestamp_ns=scaled_ns(
+                ts, 1000, "timestamp (us)", self.path, f"lines {numbers[0]}-{numbers[-1]}"
+            ),
             body_id=body,
             positions=joints[:, :, 1:4] / 1000.0,  # mm -> m
             tracking_state=CONFIDENCE_TO_TRACKING[level],
@@ -193,14 +213,15 @@ class _Merge:
     stays bounded by one chunk of each file.
     """
 
-    def __init__(self, path: Path) -> None:
-        self.reader = _OrientationRows(path)
+    def __init__(self, path: Path, allow_truncated: bool) -> None:
+        self.reader = _OrientationRows(path, allow_truncated=allow_truncated)
         self.reader.__enter__()
         self.chunks = self.reader.rows()
         self.pending: dict[tuple[int, int], np.ndarray] = {}
         self.last: int | None = None  # last orientation timestamp read
         self.exhausted = False
         self.missing = 0
+        self.matched = 0
         self.stale = 0
 
     def _read_past(self, ts: int) -> None:
@@ -224,6 +245,7 @@ class _Merge:
             if quat is None:
                 self.missing += 1
             else:
+                self.matched += 1
                 out[i] = quat
         # Older rows can no longer match (the newest instant may continue in the next chunk).
         stale = [key for key in self.pending if key[0] < newest]
@@ -235,10 +257,18 @@ class _Merge:
     def finish(self, report: ConversionReport) -> None:
         """Count what is left of the orientation file as dropped, note what was missing."""
         rest = sum(len(chunk[0]) for chunk in self.chunks)
+        report.notes.extend(self.reader.report.notes)
+        report.truncated += self.reader.report.truncated
         dropped = self.stale + len(self.pending) + rest
         if dropped:
             report.dropped["orientation row with no position row"] += dropped
-        if self.missing:
+        if self.missing and self.matched == 0:
+            report.notes.append(
+                f"warning: none of the {self.missing} position rows has an orientation row "
+                f"(all orientations NaN): is {self.reader.path.name} from the same take and "
+                "device? Its timestamps and body ids do not match"
+            )
+        elif self.missing:
             report.notes.append(
                 f"{self.missing} position rows have no orientation row (NaN orientations)"
             )

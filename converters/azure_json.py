@@ -16,12 +16,13 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any, Self
+from typing import IO, Any, Unpack
 
 import numpy as np
 import pyarrow as pa
 
-from converters.base import DEFAULT_BATCH_ROWS, FileReader, describe_file
+from converters.base import DEFAULT_BATCH_ROWS, FileReader, ReaderOptions, describe_file
+from converters.bounds import TIMESTAMP_LIMIT_NS, check_int, scaled_ns
 from converters.errors import ConversionError
 from converters.schema import TRACKED, build_batch, make_schema
 from converters.skeletons import AZURE_KINECT
@@ -45,8 +46,8 @@ def sniff(head: str) -> bool:
 class _ArrayStream:
     """Decodes the elements of one JSON array from a file, a buffer at a time."""
 
-    def __init__(self, fh: IO[str], path: Path) -> None:
-        self.fh, self.path = fh, path
+    def __init__(self, fh: IO[str], path: Path, reader: FileReader) -> None:
+        self.fh, self.path, self.reader = fh, path, reader
         self.buf, self.pos, self.eof = "", 0, False
         self.decoder = json.JSONDecoder()
 
@@ -83,18 +84,32 @@ class _ArrayStream:
             raise ConversionError(self.path, f"{marker} is not an array", "header")
         self.pos += 1
 
+    def _at_end(self, err: json.JSONDecodeError) -> bool:
+        """True when decoding failed because the text ran out: the document does not end
+        with the ``}`` that closes it (a complete file always does)."""
+        return self.eof and not self.buf.rstrip().endswith("}")
+
     def __iter__(self) -> Iterator[Any]:
         index = 0
         while (nxt := self._skip(" \t\r\n,")) != "]":
             if nxt == "":
-                raise ConversionError(
-                    self.path, "file ends inside the frames array (truncated?)", f"record {index}"
+                self.reader.truncated(
+                    f"file ends inside the frames array, after {index} complete frames",
+                    1,
+                    f"record {index}",
                 )
+                return
             try:
                 value, end = self.decoder.raw_decode(self.buf, self.pos)
             except json.JSONDecodeError as err:
                 if not self.eof and self._more():
                     continue
+                if self._at_end(err):
+                    self.reader.truncated(
+                        f"file ends inside frame {index} of the frames array", 1,
+                        f"record {index}",
+                    )  # fmt: skip
+                    return
                 raise ConversionError(
                     self.path, f"malformed JSON: {err.msg}", f"record {index}"
                 ) from err
@@ -107,27 +122,22 @@ class AzureJsonReader(FileReader):
     """Reads an offline_processor JSON into the common schema, a batch of bodies at a time."""
 
     def __init__(
-        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS
-    ) -> None:
-        super().__init__(path, source, batch_rows)
+        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS,
+        **options: Unpack[ReaderOptions],
+    ) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self._fh: IO[str] | None = None
 
-    def __enter__(self) -> Self:
+    def _enter(self) -> None:
         try:
-            self._fh = open(self.path, encoding="utf-8")
+            self._fh = open(self.path, encoding="utf-8")  # noqa: SIM115 (closed by close())
             self.joints = self._joint_order()
         except OSError as err:
-            self.close()
             raise ConversionError(self.path, f"cannot read: {err.strerror}") from err
         except UnicodeDecodeError as err:
-            self.close()
             raise ConversionError(self.path, f"not UTF-8 text ({err.reason})", "tail") from err
-        except BaseException:
-            self.close()
-            raise
         self.meta = describe_file(self, AZURE_KINECT, "azure_depth_camera", FORMAT, 30.0)
         self.schema = make_schema(self.meta, orientations=True)
-        return self
 
     def close(self) -> None:
         """Close the file; safe to call twice."""
@@ -143,6 +153,13 @@ class AzureJsonReader(FileReader):
         tail = self._fh.read()
         self._fh.seek(0)
         where = tail.rfind('"joint_names"')
+        if where < 0 and self.allow_truncated and '"frames"' in self._fh.read(_TAIL):
+            self._fh.seek(0)
+            self.report.notes.append(
+                'no "joint_names" at the end (a truncated file?): joints read in the '
+                "k4abt order the SDK writes"
+            )
+            return np.arange(_J)
         if where < 0:
             raise ConversionError(
                 self.path,
@@ -168,10 +185,13 @@ class AzureJsonReader(FileReader):
         """Bytes read so far."""
         return self._fh.tell() if self._fh is not None else 0
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
-        """Batches of up to ``batch_rows`` bodies; frames without a body are counted."""
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """Batches of up to ``batch_rows`` bodies; frames without a body are counted.
+
+        A file that ends inside the frames array is truncated: refused, or with
+        ``allow_truncated`` its complete frames converted (a cut frame never is)."""
         assert self._fh is not None
-        frames = _ArrayStream(self._fh, self.path)
+        frames = _ArrayStream(self._fh, self.path, self)
         frames.seek_key("frames")
         rows: list[tuple[int, int, int, Any, Any]] = []
         for index, frame in enumerate(frames):
@@ -187,12 +207,18 @@ class AzureJsonReader(FileReader):
             yield self._batch(rows)
 
     def _bodies(self, frame: Any, index: int) -> list[tuple[int, int, int, Any, Any]]:
+        """The frame's bodies; ids and timestamps must be JSON integers (not strings, bools
+        or fractions) within range, checked before any arithmetic."""
+        where = f"record {index}"
         try:
+            frame_id = check_int(frame["frame_id"], "frame_id", self.path, where)
+            stamp = check_int(frame["timestamp_usec"], "timestamp_usec", self.path, where,
+                              -TIMESTAMP_LIMIT_NS // 1000, TIMESTAMP_LIMIT_NS // 1000)  # fmt: skip
             return [
                 (
-                    int(frame["frame_id"]),
-                    int(frame["timestamp_usec"]),
-                    int(b["body_id"]),
+                    frame_id,
+                    stamp,
+                    check_int(b["body_id"], "body_id", self.path, where),
                     b["joint_positions"],
                     b["joint_orientations"],
                 )
@@ -205,9 +231,9 @@ class AzureJsonReader(FileReader):
 
     def _batch(self, rows: list[tuple[int, int, int, Any, Any]]) -> pa.RecordBatch:
         try:
-            positions = np.array([r[3] for r in rows], dtype=np.float64)[:, self.joints] / 1000
-            quats = np.array([r[4] for r in rows], dtype=np.float64)[:, self.joints]
-        except (ValueError, IndexError) as err:
+            positions = _numbers([r[3] for r in rows])[:, self.joints] / 1000
+            quats = _numbers([r[4] for r in rows])[:, self.joints]
+        except (ValueError, IndexError, TypeError) as err:
             raise ConversionError(
                 self.path,
                 f"joint arrays are not {_J} x 3 / {_J} x 4: {err}",
@@ -224,9 +250,21 @@ class AzureJsonReader(FileReader):
             self.schema,
             self.source,
             frame=np.array([r[0] for r in rows]),
-            device_timestamp_ns=np.array([r[1] for r in rows], dtype=np.int64) * 1000,
+            device_timestamp_ns=scaled_ns(
+                np.array([r[1] for r in rows], dtype=np.int64), 1000, "timestamp_usec", self.path
+            ),
             body_id=np.array([r[2] for r in rows]),
             positions=positions,
             tracking_state=np.full((len(rows), _J), TRACKED),
             orientations=quats,
         )
+
+
+def _numbers(values: list[Any]) -> np.ndarray:
+    """Nested JSON arrays of numbers as float64; strings are refused (numpy would parse
+    ``"1.5"`` silently). NaN and Infinity (Python's JSON reads them) pass here and are set
+    not tracked by the bounds check."""
+    array = np.array(values)
+    if array.dtype.kind not in "fiu":
+        raise ValueError(f"values of type {array.dtype} where numbers belong")
+    return array.astype(np.float64)

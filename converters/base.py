@@ -15,11 +15,12 @@ from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Protocol, Self
+from typing import IO, Protocol, Self, TypedDict, Unpack
 
 import numpy as np
 import pyarrow as pa
 
+from converters.bounds import POSITION_EXTENT_M, check_rate, validate_batch
 from converters.errors import ConversionError
 from converters.schema import StreamMeta
 from converters.skeletons import SkeletonModel
@@ -34,13 +35,19 @@ class ConversionReport:
     """Counts of what a conversion did with its input, for the CLI and ``inspect``.
 
     ``records`` counts the format's own records (frames for per-frame formats, lines for
-    per-row formats); ``dropped`` maps a reason to how many records were not converted.
+    per-row formats); ``dropped`` maps a reason to how many records were not converted;
+    ``invalid_joints`` maps a reason to how many joint samples the bounds check set not
+    tracked (:func:`converters.bounds.validate_batch`); ``truncated`` counts the records a
+    truncated file announces but lacks (the partial one included), converted with
+    ``allow_truncated``; ``notes`` say what else the user should know.
     """
 
     records: int = 0
     rows: int = 0
     dropped: Counter[str] = field(default_factory=Counter)
     notes: list[str] = field(default_factory=list)
+    invalid_joints: Counter[str] = field(default_factory=Counter)
+    truncated: int = 0
 
     def to_dict(self) -> dict[str, object]:
         """JSON-ready form, as stored in kinlog Arrow files and printed by ``--json``."""
@@ -49,16 +56,39 @@ class ConversionReport:
             "rows": self.rows,
             "dropped": dict(self.dropped),
             "notes": list(self.notes),
+            "invalid_joints": dict(self.invalid_joints),
+            "truncated": self.truncated,
         }
 
     @classmethod
-    def from_dict(cls, doc: dict[str, object]) -> ConversionReport:
-        """Inverse of :meth:`to_dict`."""
+    def from_dict(cls, doc: object, path: str | Path | None = None) -> ConversionReport:
+        """Inverse of :meth:`to_dict`, type-checked (the document comes from a file); the
+        keys added later (``invalid_joints``, ``truncated``) may be absent."""
+
+        def counts(value: object, key: str) -> Counter[str]:
+            if not isinstance(value, dict) or not all(
+                isinstance(k, str) and type(v) is int and v >= 0 for k, v in value.items()
+            ):
+                raise ConversionError(path, f"report {key!r} is not a map of counts", "report")
+            return Counter(value)
+
+        def count(value: object, key: str) -> int:
+            if type(value) is not int or value < 0:
+                raise ConversionError(path, f"report {key!r} is not a count: {value!r}", "report")
+            return value
+
+        if not isinstance(doc, dict) or not {"records", "rows", "dropped", "notes"} <= set(doc):
+            raise ConversionError(path, "malformed conversion report", "report")
+        notes = doc["notes"]
+        if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
+            raise ConversionError(path, "report 'notes' is not a list of strings", "report")
         return cls(
-            records=int(doc["records"]),  # type: ignore[call-overload]
-            rows=int(doc["rows"]),  # type: ignore[call-overload]
-            dropped=Counter(doc["dropped"]),  # type: ignore[arg-type]
-            notes=list(doc["notes"]),  # type: ignore[call-overload]
+            records=count(doc["records"], "records"),
+            rows=count(doc["rows"], "rows"),
+            dropped=counts(doc["dropped"], "dropped"),
+            notes=list(notes),
+            invalid_joints=counts(doc.get("invalid_joints", {}), "invalid_joints"),
+            truncated=count(doc.get("truncated", 0), "truncated"),
         )
 
 
@@ -88,20 +118,65 @@ class SkeletonReader(Protocol):
         ...
 
 
+class ReaderOptions(TypedDict, total=False):
+    """The options every reader takes (``open_reader`` passes them to any format)."""
+
+    allow_truncated: bool
+    max_extent_m: float
+
+
 class FileReader:
     """What every reader of one input file starts with: the path, the source name its rows
-    get (default: the file's stem), the batch size, and an empty report."""
+    get (default: the file's stem), the batch size, the bounds and an empty report.
+
+    The base owns the two entry points and subclasses fill in ``_enter`` (read the header,
+    set ``meta`` and ``schema``) and ``_batches``. Around them it guarantees, for every
+    format: the frame rate is within bounds, every batch passes
+    :func:`~converters.bounds.validate_batch`, a file with no records (frames or rows)
+    is refused (unless ``empty_ok``), and any exception of a parser or library below
+    (``ValueError``, ``struct.error``, ``RecursionError``, sqlite, zstd ...) surfaces as a
+    :class:`ConversionError` naming the file and :meth:`where` it was.
+
+    ``allow_truncated``: a file shorter than its header says converts its complete records,
+    the truncation noted in the report (:meth:`truncated`), instead of being refused.
+    ``max_extent_m``: the position bound (default
+    :data:`~converters.bounds.POSITION_EXTENT_M`).
+    """
 
     path: Path
     meta: StreamMeta
     schema: pa.Schema
+    empty_ok = False  # True for kinlog's own files, where an empty stream is a valid result
 
     def __init__(self, path: str | Path, source: str | None = None,
-                 batch_rows: int = DEFAULT_BATCH_ROWS) -> None:  # fmt: skip
+                 batch_rows: int = DEFAULT_BATCH_ROWS, *, allow_truncated: bool = False,
+                 max_extent_m: float = POSITION_EXTENT_M) -> None:  # fmt: skip
         self.path = Path(path)
         self.source = source or self.path.stem
         self.batch_rows = batch_rows
         self.report = ConversionReport()
+        self.allow_truncated = allow_truncated
+        if not (isinstance(max_extent_m, int | float) and 0 < max_extent_m < float("inf")):
+            raise ConversionError(self.path, f"max_extent_m {max_extent_m!r} is not a positive "
+                                  "finite number of metres")  # fmt: skip
+        self.max_extent_m = float(max_extent_m)
+
+    def __enter__(self) -> Self:
+        try:
+            self._enter()
+            meta = getattr(self, "meta", None)  # helpers (a merged second file) have none
+            if meta is not None:
+                check_rate(meta.rate_hz, self.path, "header")
+        except ConversionError:
+            self.close()
+            raise
+        except Exception as err:
+            self.close()
+            raise self.unexpected(err) from err
+        except BaseException:
+            self.close()
+            raise
+        return self
 
     def __exit__(
         self,
@@ -110,6 +185,62 @@ class FileReader:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+    def _enter(self) -> None:
+        """Open the input and read its header: set ``meta`` and ``schema``."""
+        raise NotImplementedError
+
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """The format's batches, before the bounds check."""
+        raise NotImplementedError
+
+    def batches(self) -> Iterator[pa.RecordBatch]:
+        """Record batches in ``schema``, in file order, each checked against the bounds;
+        fills ``report`` as it goes."""
+        inner = self._batches()
+        while True:
+            try:
+                batch = next(inner)
+            except StopIteration:
+                break
+            except ConversionError:
+                raise
+            except Exception as err:
+                raise self.unexpected(err) from err
+            yield validate_batch(
+                batch, self.path, self.report.invalid_joints, self.max_extent_m, self.where()
+            )
+        if self.report.records == 0 and not self.empty_ok:
+            raise ConversionError(
+                self.path, "holds no frames (a header and no data?): nothing to convert",
+                self.where(),
+            )  # fmt: skip
+
+    def where(self) -> str:
+        """Where in the input the reader is, for error messages (records read so far)."""
+        return f"record {self.report.records}"
+
+    def unexpected(self, err: BaseException) -> ConversionError:
+        """A library's or parser's own exception as the one error type, naming the place."""
+        text = str(err).splitlines()[0][:200] if str(err) else ""
+        return ConversionError(
+            self.path,
+            f"damaged or malformed input ({type(err).__name__}{': ' + text if text else ''})",
+            self.where(),
+        )
+
+    def truncated(self, message: str, missing: int, where: str | None = None) -> None:
+        """The file ends before what its header announces: refuse it, or with
+        ``allow_truncated`` note it and count ``missing`` records (the caller then converts
+        the complete records only)."""
+        if not self.allow_truncated:
+            raise ConversionError(
+                self.path,
+                f"{message} (truncated); --allow-truncated converts the complete frames",
+                where or self.where(),
+            )
+        self.report.truncated += max(missing, 1)
+        self.report.notes.append(f"truncated: {message}; the complete frames were converted")
 
     def close(self) -> None:
         """Release what the reader holds (files, arrays); safe to call twice."""
@@ -123,23 +254,24 @@ class TextReader(FileReader):
     """
 
     def __init__(self, path: str | Path, source: str | None = None,
-                 batch_rows: int = DEFAULT_BATCH_ROWS) -> None:  # fmt: skip
-        super().__init__(path, source, batch_rows)
+                 batch_rows: int = DEFAULT_BATCH_ROWS,
+                 **options: Unpack[ReaderOptions]) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self.line_no = 0
         self._file: IO[str] | None = None
+        self.partial_line = False  # the last line read is the file's last and has no newline
 
-    def __enter__(self) -> Self:
+    def _enter(self) -> None:
         try:
             # newline=None: universal newlines, so CRLF and LF files read the same.
-            self._file = open(self.path, encoding="utf-8", newline=None)
-            self._open()
+            self._file = open(self.path, encoding="utf-8", newline=None)  # noqa: SIM115
         except OSError as err:
-            self.close()
             raise ConversionError(self.path, f"cannot read: {err.strerror}") from err
-        except BaseException:
-            self.close()
-            raise
-        return self
+        self._open()
+
+    def where(self) -> str:
+        """The current line."""
+        return f"line {self.line_no}"
 
     def close(self) -> None:
         """Close the file; safe to call twice."""
@@ -168,6 +300,7 @@ class TextReader(FileReader):
             except UnicodeDecodeError as err:
                 raise ConversionError(self.path, f"not UTF-8 text ({err.reason})",
                                       f"near line {self.line_no + 1}") from err  # fmt: skip
+            self.partial_line = not line.endswith("\n")
             yield line
 
     def take(self, n: int) -> list[str]:
@@ -283,14 +416,36 @@ class RowTextReader(TextReader):
     """
 
     def __init__(self, path: str | Path, source: str | None = None,
-                 batch_rows: int = DEFAULT_BATCH_ROWS) -> None:  # fmt: skip
-        super().__init__(path, source, batch_rows)
+                 batch_rows: int = DEFAULT_BATCH_ROWS,
+                 **options: Unpack[ReaderOptions]) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self._last_timestamp: int | None = None
         self._frame = -1
+        self.partial_row: int | None = None
 
-    def line_chunks(self, strip: str = "") -> Iterator[tuple[list[str], list[int]]]:
+    def drop_partial(self, lines: list[str], numbers: list[int], missing: int = 1) -> None:
+        """Refuse the chunk's last line when it is the file's partial last row, or with
+        ``allow_truncated`` drop it from ``lines`` and ``numbers`` and note the truncation
+        (``missing``: records the file lacks, the partial one included)."""
+        if self.partial_row is None or not numbers or numbers[-1] != self.partial_row:
+            return
+        self.truncated(
+            f"file ends inside line {self.partial_row} (no line end): a partial row",
+            missing,
+            f"line {self.partial_row}",
+        )
+        self.report.dropped["partial row at the end of a truncated file"] += 1
+        del lines[-1], numbers[-1]
+
+    def line_chunks(self, strip: str = "", complete: Callable[[str], bool] | None = None
+                    ) -> Iterator[tuple[list[str], list[int]]]:  # fmt: skip
         """Non-blank data lines (stripped of trailing ``strip`` characters) with their numbers,
-        ``batch_rows`` at a time."""
+        ``batch_rows`` at a time.
+
+        A last line without its newline (every writer of these formats ends each row with
+        one) is a row the file was cut in, unless ``complete(line)`` says otherwise: its
+        number goes to ``partial_row``, for the reader to refuse or drop it
+        (:meth:`drop_partial`)."""
         lines: list[str] = []
         numbers: list[int] = []
         for raw in self.lines():
@@ -298,6 +453,8 @@ class RowTextReader(TextReader):
             line = raw.rstrip().rstrip(strip)
             if not line:
                 continue
+            if self.partial_line and not (complete is not None and complete(raw)):
+                self.partial_row = self.line_no
             self.report.records += 1
             lines.append(line)
             numbers.append(self.line_no)
@@ -327,6 +484,10 @@ def integer_column(reader: TextReader, values: np.ndarray, numbers: list[int],
 
     Values are exact in float64 up to 2**53, far beyond any device clock in these formats.
     """
+    beyond = np.flatnonzero(~(np.abs(values) < 2.0**63))
+    if beyond.size:
+        raise reader.error(f"{what} {values[beyond[0]]!r} is out of the int64 range",
+                           numbers[beyond[0]])  # fmt: skip
     ints = values.astype(np.int64)
     bad = np.flatnonzero(ints != values)
     if bad.size:

@@ -24,17 +24,20 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Unpack
 
 import numpy as np
 import pyarrow as pa
 
 from converters.base import (
     DEFAULT_BATCH_ROWS,
+    ReaderOptions,
     RowTextReader,
     TextReader,
     describe_file,
     parse_numbers,
 )
+from converters.bounds import float_ns
 from converters.errors import ConversionError
 from converters.schema import TRACKED, build_batch, make_schema
 from converters.skeletons import SkeletonModel
@@ -387,8 +390,9 @@ class BvhReader(RowTextReader):
 
     def __init__(self, path: str | Path, source: str | None = None,
                  batch_rows: int = DEFAULT_BATCH_ROWS,
-                 units: str | float | None = None) -> None:  # fmt: skip
-        super().__init__(path, source, batch_rows)
+                 units: str | float | None = None,
+                 **options: Unpack[ReaderOptions]) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self.units = units
         self.leading_tpose = False
 
@@ -401,20 +405,27 @@ class BvhReader(RowTextReader):
         )
         self.schema = make_schema(self.meta, orientations=True)
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
-        """One batch per ``batch_rows`` frames; blank lines are skipped."""
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """One batch per ``batch_rows`` frames; blank lines are skipped.
+
+        Fewer lines than ``Frames:`` announces is a truncated file: refused, or with
+        ``allow_truncated`` the complete frames converted (a cut last line never is)."""
         done = 0
         for lines, numbers in self.line_chunks():
             if done + len(lines) > self.n_frames:
                 raise self.error(f"data after the last of the {self.n_frames} frames the "
                                  "header announces", numbers[self.n_frames - done])  # fmt: skip
-            values = parse_numbers(self, lines, numbers.__getitem__,
-                                   self.hierarchy.n_channels, " ")  # fmt: skip
-            yield self._batch(values, done)
-            done += len(lines)
-        if done < self.n_frames:
-            raise self.error(f"file ends after {done} of the {self.n_frames} frames the header "
-                             "announces (truncated?)", self.line_no + 1)  # fmt: skip
+            if done + len(lines) < self.n_frames:  # acts on the file's last line only
+                self.drop_partial(lines, numbers, self.n_frames - done - len(lines) + 1)
+            if lines:
+                values = parse_numbers(self, lines, numbers.__getitem__,
+                                       self.hierarchy.n_channels, " ")  # fmt: skip
+                yield self._batch(values, done)
+                done += len(lines)
+        if done < self.n_frames and not self.report.truncated:
+            self.truncated(f"file ends after {done} of the {self.n_frames} frames its "
+                           "header announces (Frames:)", self.n_frames - done,
+                           f"line {self.line_no + 1}")  # fmt: skip
 
     def _batch(self, values: np.ndarray, first_frame: int) -> pa.RecordBatch:
         positions, rotations = self.hierarchy.forward_kinematics(values)
@@ -426,7 +437,8 @@ class BvhReader(RowTextReader):
         self.report.rows += len(values)
         return build_batch(
             self.schema, self.source, frame=frames,
-            device_timestamp_ns=np.round(frames * (self.frame_time_s * 1e9)).astype(np.int64),
+            device_timestamp_ns=float_ns(frames * (self.frame_time_s * 1e9), "frame time",
+                                         self.path),
             body_id=np.zeros(len(values), dtype=np.int64), positions=positions,
             tracking_state=np.full(positions.shape[:2], TRACKED, dtype=np.uint8),
             orientations=quaternions(rotations),

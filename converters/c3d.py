@@ -15,12 +15,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Unpack
 
 import numpy as np
 import pyarrow as pa
 
-from converters.base import DEFAULT_BATCH_ROWS, FileReader, describe_file
+from converters.base import DEFAULT_BATCH_ROWS, FileReader, ReaderOptions, describe_file
+from converters.bounds import float_ns
 from converters.errors import ConversionError
 from converters.schema import (
     NOT_TRACKED,
@@ -49,12 +50,18 @@ class C3dReader(FileReader):
     """Reads the 3D points of a C3D file into the common schema."""
 
     def __init__(
-        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS
-    ) -> None:
-        super().__init__(path, source, batch_rows)
+        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS,
+        **options: Unpack[ReaderOptions],
+    ) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self._done = 0
+        self.points = self.residuals = np.empty(0)
 
-    def __enter__(self) -> Self:
+    def where(self) -> str:
+        """The frame being converted."""
+        return f"frame {self._done}"
+
+    def _enter(self) -> None:
         import ezc3d
 
         try:
@@ -82,6 +89,7 @@ class C3dReader(FileReader):
                 self.path, f"point rate {self.rate_hz} is not positive", "POINT:RATE"
             )
         self.first_frame = int(c3d["header"]["points"]["first_frame"])
+        self._check_length(c3d)
         self._note_analogs(c3d)
         model = model_from_names(
             f"c3d:{self.path.stem}", _unique(labels[: self.points.shape[1]]), []
@@ -97,7 +105,20 @@ class C3dReader(FileReader):
             ]
         )
         self.schema = make_schema(self.meta, extra=self.extra_type)
-        return self
+
+    def _check_length(self, c3d: dict[str, Any]) -> None:
+        """The header's frame range (first to last frame) against the frames the file holds:
+        ezc3d silently returns only the complete frames of a truncated file."""
+        header = c3d["header"]["points"]
+        announced = int(header["last_frame"]) - int(header["first_frame"]) + 1
+        held = int(self.points.shape[2])
+        if held < announced:
+            self.truncated(
+                f"the file holds {held} complete frames of the {announced} its header announces "
+                f"(frames {header['first_frame']}-{header['last_frame']})",
+                announced - held,
+                f"byte {self.path.stat().st_size} (end of file)",
+            )
 
     def _note_analogs(self, c3d: dict[str, Any]) -> None:
         analog = c3d["parameters"].get("ANALOG", {})
@@ -118,7 +139,7 @@ class C3dReader(FileReader):
         total = max(self.points.shape[-1], 1) if self.points.size else 1
         return self.path.stat().st_size * self._done // total
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
+    def _batches(self) -> Iterator[pa.RecordBatch]:
         """Batches of ``batch_rows`` frames; frame numbers count from the file's first."""
         n_frames = self.points.shape[2]
         for start in range(0, n_frames, self.batch_rows):
@@ -134,7 +155,9 @@ class C3dReader(FileReader):
                 self.schema,
                 self.source,
                 frame=frames,
-                device_timestamp_ns=np.round(frames * (1e9 / self.rate_hz)).astype(np.int64),
+                device_timestamp_ns=float_ns(
+                    frames * (1e9 / self.rate_hz), "frame time", self.path
+                ),
                 body_id=np.zeros(stop - start, dtype=np.int64),
                 positions=np.where(valid[..., None], xyz * self.scale, np.nan),
                 tracking_state=np.where(valid, TRACKED, NOT_TRACKED),

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 
 from converters.base import RowTextReader, describe_file, integer_column, parse_numbers
+from converters.bounds import scaled_ns
 from converters.schema import build_batch, make_schema
 from converters.skeletons import KINECT_V2
 
@@ -50,9 +51,17 @@ class KinectCsvReader(RowTextReader):
         self._carry = (int(frames[-1]), int(index[-1]) + 1) if len(frames) else self._carry
         return index
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
-        """Batches of ``batch_rows`` lines; bodies of one timestamp get ids 0, 1, ..."""
-        for lines, numbers in self.line_chunks(strip=","):
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """Batches of ``batch_rows`` lines; bodies of one timestamp get ids 0, 1, ...
+
+        Every row ends with a comma, so a last line without its newline is complete only
+        when it still ends with one; else it is the row the file was cut in."""
+        for lines, numbers in self.line_chunks(
+            strip=",", complete=lambda raw: raw.rstrip().endswith(",")
+        ):
+            self.drop_partial(lines, numbers)
+            if not lines:
+                continue
             values = parse_numbers(self, lines, numbers.__getitem__, _N_FIELDS, ",")
             ticks = integer_column(self, values[:, 0], numbers, "timestamp")
             joints = values[:, 1:].reshape(len(lines), KINECT_V2.n_joints, 4)
@@ -71,7 +80,13 @@ class KinectCsvReader(RowTextReader):
                 self.schema,
                 self.source,
                 frame=frames,
-                device_timestamp_ns=ticks * TICK_NS,
+                device_timestamp_ns=scaled_ns(
+                    ticks,
+                    TICK_NS,
+                    "timestamp (ticks)",
+                    self.path,
+                    f"lines {numbers[0]}-{numbers[-1]}",
+                ),
                 body_id=self._index_within_frame(frames),
                 positions=joints[:, :, :3],
                 tracking_state=tracking,

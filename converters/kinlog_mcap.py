@@ -31,7 +31,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self
+from typing import IO, Any, Self, Unpack
 
 import numpy as np
 import pyarrow as pa
@@ -43,7 +43,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 
 from converters.arrow_file import atomic_path
-from converters.base import DEFAULT_BATCH_ROWS, ConversionReport
+from converters.base import DEFAULT_BATCH_ROWS, FileReader, ReaderOptions
 from converters.errors import ConversionError
 from converters.schema import COORDINATES, NOT_TRACKED, StreamMeta, fixed_list_array, kinlog_version
 
@@ -484,13 +484,16 @@ class KinlogMcapWriter:
 # --- reader ---
 
 # What a damaged MCAP raises from the mcap package and the stdlib decoders under it.
-_MCAP_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, TypeError, OSError)
+_MCAP_ERRORS = (McapError, struct.error, EOFError, ValueError, KeyError, TypeError, OSError,
+                OverflowError, MemoryError, IndexError, RuntimeError)  # fmt: skip
+"""What a damaged MCAP raised in the fuzz campaign; zstd and lz4 errors have no common base
+and reach :meth:`FileReader.batches`'s net, which names the message too."""
 # Rows per batch: decoded JSON rows are Python objects (~5 KB a 25-joint row), so batches are
 # a quarter of the converters' default to keep the working set near theirs.
 MCAP_BATCH_ROWS = DEFAULT_BATCH_ROWS // 4
 
 
-class KinlogMcapReader:
+class KinlogMcapReader(FileReader):
     """Reads one stream of a kinlog MCAP back into the common schema, a batch at a time.
 
     ``topic`` picks the stream (its skeleton topic or its name); by default the only stream,
@@ -503,28 +506,30 @@ class KinlogMcapReader:
         source: str | None = None,
         topic: str | None = None,
         batch_rows: int = MCAP_BATCH_ROWS,
+        **options: Unpack[ReaderOptions],
     ) -> None:
-        self.path = Path(path)
+        super().__init__(path, source, batch_rows, **options)
         self.source = source  # rows keep their stored source name: the round trip is exact
         self.requested = topic
-        self.batch_rows = batch_rows
-        self.report = ConversionReport()
         self._done = 0
         self._total = 1
+        self._file: IO[bytes] | None = None
 
-    def __enter__(self) -> Self:
+    empty_ok = True  # an empty stream is a valid kinlog export
+
+    def _enter(self) -> None:
         try:
-            self._file = open(self.path, "rb")
+            self._file = open(self.path, "rb")  # noqa: SIM115 (closed by close())
         except OSError as err:
             raise ConversionError(self.path, f"cannot read: {err.strerror}") from err
-        try:
-            self._open()
-        except BaseException:
-            self._file.close()
-            raise
-        return self
+        self._open()
+
+    def where(self) -> str:
+        """The message being decoded."""
+        return f"message {self._done} of {getattr(self, 'topic', 'the file')}"
 
     def _open(self) -> None:
+        assert self._file is not None
         try:
             mcap = make_reader(self._file)
             profile = mcap.get_header().profile
@@ -576,19 +581,17 @@ class KinlogMcapReader:
             f"topic (one of {', '.join(sorted(streams)) or 'none'})",
         )
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self._file.close()
+    def close(self) -> None:
+        """Close the file; safe to call twice."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     def position(self) -> int:
         """Bytes consumed, estimated from the share of the stream's messages read."""
         return self.path.stat().st_size * min(self._done, self._total) // self._total
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
+    def _batches(self) -> Iterator[pa.RecordBatch]:
         """The stream's rows in file order, ``batch_rows`` at a time."""
         rows: list[dict[str, Any]] = []
         for row in self._rows():
@@ -602,6 +605,7 @@ class KinlogMcapReader:
     def _rows(self) -> Iterator[dict[str, Any]]:
         """The stream's messages in file order, one chunk in memory at a time (the mcap
         package's file-order iteration reads every chunk before yielding a message)."""
+        assert self._file is not None
         for chunk in self._chunks:
             try:
                 self._file.seek(chunk.chunk_start_offset + 1 + 8)  # past opcode and length
@@ -622,7 +626,7 @@ class KinlogMcapReader:
     def _batch(self, rows: list[dict[str, Any]]) -> pa.RecordBatch:
         try:
             batch = decode_rows(rows, self.schema)
-        except (KeyError, TypeError, ValueError, pa.ArrowInvalid) as err:
+        except (KeyError, TypeError, ValueError, OverflowError, pa.ArrowInvalid) as err:
             where = f"near message {self._done} of {self.topic}"
             raise ConversionError(
                 self.path, f"message does not match the stream's schema: {err!r}", where

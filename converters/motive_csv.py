@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from converters.base import RowTextReader, describe_file
+from converters.bounds import float_ns
 from converters.schema import (
     NOT_TRACKED,
     TRACKED,
@@ -40,8 +41,10 @@ _EXTRA_FIELDS = {"Mean Marker Error": "mean_marker_error", "Marker Quality": "ma
 
 
 def sniff(head: str) -> bool:
-    """True when the first cell reads ``Format Version`` and a ``Type`` row follows."""
-    return head.startswith("Format Version,") and "\n,Type," in head
+    """True when the first cell reads ``Format Version`` and a ``Type`` row (or, in an
+    export without assets, the ``Frame,Time`` row) follows: the reader then says what is
+    missing rather than detection calling it another format."""
+    return head.startswith("Format Version,") and ("\n,Type," in head or "\nFrame,Time" in head)
 
 
 @dataclass
@@ -70,6 +73,7 @@ class MotiveCsvReader(RowTextReader):
             )
         self.scale = self._units()
         self.rate_hz = self._rate()
+        self.expected = self._expected_frames()
         self.quaternion = self.info.get("Rotation Type", "Quaternion") == "Quaternion"
         names = _unique_names(self.entities)
         bones = [(names[i], names[j]) for i, j in _bone_pairs(self.entities)]
@@ -104,6 +108,19 @@ class MotiveCsvReader(RowTextReader):
                 continue  # the blank row after the metadata
             rows[cells[1] if cells[1] in _LABELS else "field"] = cells
 
+    def _expected_frames(self) -> int | None:
+        """``Total Exported Frames`` from the header, when it states one."""
+        raw = self.info.get("Total Exported Frames")
+        if raw is None or raw == "":
+            return None
+        try:
+            value = int(raw)
+        except ValueError:
+            raise self.error(f"Total Exported Frames {raw!r} is not a whole number", 1) from None
+        if value < 0:
+            raise self.error(f"Total Exported Frames {value} is negative", 1)
+        return value
+
     def _units(self) -> float:
         units = self.info.get("Length Units")
         if units is None:
@@ -135,13 +152,35 @@ class MotiveCsvReader(RowTextReader):
             fields.append(pa.field("rotation_euler_deg", per_joint(3), nullable=False))
         return pa.struct(fields)
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
-        """Batches of ``batch_rows`` frames; empty cells become missing joints."""
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """Batches of ``batch_rows`` frames; empty cells become missing joints.
+
+        The header's ``Total Exported Frames`` says how many rows follow: fewer is a
+        truncated export (refused, or with ``allow_truncated`` its complete rows converted),
+        and a cut last row is never converted (its empty cells would read as occluded)."""
         for lines, numbers in self.line_chunks():
+            partial = self.partial_row is not None and numbers[-1:] == [self.partial_row]
+            if partial and (self.expected is None or self.report.records < self.expected):
+                self.drop_partial(lines, numbers, self._missing() + 1)
+                self._noted = True
+            if not lines:
+                continue
             values = self._values(lines, numbers)
             frames = self._frames(values[:, 0], numbers)
             self.report.rows += len(lines)
             yield self._batch(values, frames)
+        if self.expected is not None and self.report.records < self.expected and not self._noted:
+            self.truncated(
+                f"file ends after {self.report.records} of the {self.expected} frames "
+                "its header announces (Total Exported Frames)",
+                self._missing(),
+                f"line {self.line_no + 1}",
+            )
+
+    _noted = False
+
+    def _missing(self) -> int:
+        return max((self.expected or 0) - self.report.records, 0)
 
     def _values(self, lines: list[str], numbers: list[int]) -> np.ndarray:
         """The chunk as floats, NaN for empty cells; short rows padded (trailing empties).
@@ -205,7 +244,7 @@ class MotiveCsvReader(RowTextReader):
             self.schema,
             self.source,
             frame=frames,
-            device_timestamp_ns=np.round(frames * (1e9 / self.rate_hz)).astype(np.int64),
+            device_timestamp_ns=float_ns(frames * (1e9 / self.rate_hz), "frame time", self.path),
             body_id=np.zeros(n, dtype=np.int64),
             positions=positions,
             tracking_state=np.where(present, TRACKED, NOT_TRACKED),
@@ -216,6 +255,12 @@ class MotiveCsvReader(RowTextReader):
 
 def _entities(reader: MotiveCsvReader, rows: dict[str, list[str]]) -> list[_Entity]:
     """Group the data columns by (type, name) into entities, in column order."""
+    if "Type" not in rows and len([c for c in rows["axis"] if c]) <= 2:
+        raise reader.error(
+            "the export holds no assets (no marker, rigid body or skeleton columns, only "
+            "Frame and Time): export again from Motive with markers, rigid bodies or "
+            "skeletons enabled"
+        )
     for label in ("Type", "Name", "field"):
         if label not in rows:
             raise reader.error(f"header has no {label!r} row (is this a Motive export?)")

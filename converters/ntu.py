@@ -61,6 +61,10 @@ def sniff(head: str) -> bool:
     return len(lines[2].split()) == _INFO_FIELDS and lines[3].strip() == str(_N_JOINTS)
 
 
+class _Truncated(Exception):
+    """The file ends inside a frame (caught in ``_batches``)."""
+
+
 class _Chunk:
     """Rows collected for one record batch: per-body info and the raw joint lines."""
 
@@ -72,6 +76,11 @@ class _Chunk:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def cut(self, rows: int) -> None:
+        """Keep the first ``rows`` bodies (drop a frame the file ends inside)."""
+        del self.frames[rows:], self.info[rows:], self.joint_line_nos[rows:]
+        del self.joint_lines[rows * _N_JOINTS :]
 
 
 class NtuReader(TextReader):
@@ -85,6 +94,8 @@ class NtuReader(TextReader):
 
     def _int(self, line: str | None, what: str) -> int:
         if line is None:
+            if what != "frame count":
+                raise _Truncated
             raise self.error(f"file ends where the {what} should be (truncated?)", self.line_no + 1)
         try:
             value = int(line)
@@ -94,27 +105,45 @@ class NtuReader(TextReader):
             raise self.error(f"negative {what} {value}")
         return value
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
-        """One batch per ``batch_rows`` bodies; frames with no body add no row."""
+    def _batches(self) -> Iterator[pa.RecordBatch]:
+        """One batch per ``batch_rows`` bodies; frames with no body add no row.
+
+        A file that ends before the frame count of line 1 is truncated: refused, or with
+        ``allow_truncated`` its complete frames converted (the cut frame dropped whole)."""
         chunk = _Chunk()
         for frame in range(self.n_frames):
-            n_bodies = self._int(self.readline(), f"body count of frame {frame}")
-            self.report.records += 1
-            if n_bodies == 0:
-                self.report.dropped["frame with no body"] += 1
-            for _ in range(n_bodies):
-                self._read_body(frame, chunk)
+            start = len(chunk)
+            try:
+                n_bodies = self._int(self.readline(), f"body count of frame {frame}")
+                self.report.records += 1
+                if n_bodies == 0:
+                    self.report.dropped["frame with no body"] += 1
+                for _ in range(n_bodies):
+                    self._read_body(frame, chunk, last=frame == self.n_frames - 1)
+            except _Truncated:
+                self.truncated(
+                    f"file ends inside frame {frame} of the {self.n_frames} its first "
+                    "line announces",
+                    self.n_frames - frame,
+                    f"line {self.line_no + 1}",
+                )
+                chunk.cut(start)
+                break
             if len(chunk) >= self.batch_rows:
                 yield self._flush(chunk)
                 chunk = _Chunk()
+        else:
+            if len(chunk):
+                yield self._flush(chunk)
+            self._check_end()
+            return
         if len(chunk):
             yield self._flush(chunk)
-        self._check_end()
 
-    def _read_body(self, frame: int, chunk: _Chunk) -> None:
+    def _read_body(self, frame: int, chunk: _Chunk, last: bool) -> None:
         info_line = self.readline()
-        if info_line is None:
-            raise self.error(f"file ends inside frame {frame} (truncated?)", self.line_no + 1)
+        if info_line is None or self.partial_line:
+            raise _Truncated
         fields = info_line.split()
         if len(fields) != _INFO_FIELDS:
             raise self.error(f"body info line has {len(fields)} fields, expected {_INFO_FIELDS}")
@@ -125,19 +154,22 @@ class NtuReader(TextReader):
             raise self.error(f"body info line: {err}") from err
         # Hand confidences and states, the restricted flag and the body's tracking state are
         # small SDK enums; clipped edges a bit mask; lean two finite numbers.
+        if not -(2**63) <= info[0] < 2**63:
+            raise self.error(f"body id {info[0]} is out of the int64 range")
         small = info[2:7] + info[9:10]
         if not (all(0 <= v <= 255 for v in small) and 0 <= info[1] < 2**31
                 and all(np.isfinite(info[7:9]))):  # fmt: skip
             raise self.error("body info line holds a value out of range for its field")
         n_joints = self._int(self.readline(), "joint count")
+        if self.partial_line:
+            raise _Truncated
         if n_joints != _N_JOINTS:
             raise self.error(f"joint count {n_joints}, expected {_N_JOINTS} (Kinect v2)")
         first = self.line_no + 1
         block = self.take(_N_JOINTS)
-        if len(block) < _N_JOINTS:
-            raise self.error(
-                f"file ends inside the joints of frame {frame} (truncated?)", self.line_no + 1
-            )
+        # A joint line cut short has fewer fields, except at the very end of a complete file.
+        if len(block) < _N_JOINTS or (self.partial_line and not last):
+            raise _Truncated
         chunk.frames.append(frame)
         chunk.info.append(info)
         chunk.joint_lines.extend(block)

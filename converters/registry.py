@@ -27,6 +27,8 @@ from converters.base import SkeletonReader
 from converters.errors import ConversionError
 
 _HEAD_BYTES = 64 * 1024
+COMMON_OPTIONS = frozenset({"allow_truncated", "max_extent_m"})
+"""Options of every reader (:class:`converters.base.ReaderOptions`)."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +138,11 @@ def open_reader(
     """A reader for ``path`` (not yet entered: use it in ``with``).
 
     ``format`` overrides detection; ``options`` are format-specific (``orientations`` for
-    the Azure CSV) and refused by formats that do not take them.
+    the Azure CSV) and refused by formats that do not take them, except the ones every
+    reader takes (:data:`COMMON_OPTIONS`): ``allow_truncated`` (convert the complete
+    frames of a truncated file, noting it in the report, instead of refusing it) and
+    ``max_extent_m`` (the position bound, default
+    :data:`converters.bounds.POSITION_EXTENT_M`).
     """
     if format is None:
         fmt = detect(path)
@@ -145,6 +151,6 @@ def open_reader(
     else:
         raise ConversionError(path, f"unknown format {format!r}; known: {', '.join(FORMATS)}")
     given = {k for k, v in options.items() if v is not None}
-    if given - fmt.options:
+    if given - fmt.options - COMMON_OPTIONS:
         raise ConversionError(path, f"format {fmt.name} takes no option {sorted(given)[0]!r}")
     return fmt.open(path, source=source, **{k: options[k] for k in given})

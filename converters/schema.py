@@ -113,6 +113,7 @@ class StreamMeta:
                     f"(it reads version {SCHEMA_VERSION}); convert the input again",
                 )
             sk = doc["skeleton"]
+            _check_skeleton(sk, path)
             skeleton = model_from_names(sk["name"], sk["joints"], [tuple(b) for b in sk["bones"]])
             meta = cls(
                 skeleton=skeleton,
@@ -134,6 +135,27 @@ class StreamMeta:
             )
         _check_layout(schema, skeleton.n_joints, path)
         return meta
+
+
+def _check_skeleton(sk: object, path: str | Path | None) -> None:
+    """Refuse skeleton metadata whose joints are not unique strings or whose bones name
+    joints it does not have (both would mislabel every joint downstream)."""
+    if not isinstance(sk, dict) or not isinstance(sk.get("name"), str):
+        raise ConversionError(path, "malformed kinlog metadata: skeleton lacks a name")
+    joints, bones = sk.get("joints"), sk.get("bones")
+    if not isinstance(joints, list) or not joints or not all(isinstance(j, str) for j in joints):
+        raise ConversionError(path, "malformed kinlog metadata: joints are not a list of names")
+    if len(set(joints)) != len(joints):
+        dup = next(j for j in joints if joints.count(j) > 1)
+        raise ConversionError(path, f"malformed kinlog metadata: joint {dup!r} appears twice")
+    if not isinstance(bones, list):
+        raise ConversionError(path, "malformed kinlog metadata: bones are not a list")
+    known = set(joints)
+    for bone in bones:
+        if not (isinstance(bone, list) and len(bone) == 2 and all(b in known for b in bone)):
+            raise ConversionError(
+                path, f"malformed kinlog metadata: bone {bone!r} is not a pair of its joints"
+            )
 
 
 def _joint_list(value_type: pa.DataType, n_joints: int) -> pa.DataType:

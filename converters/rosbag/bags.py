@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,15 @@ _BAG_ERRORS = (
     struct.error,
     IndexError,
     ValueError,
+    KeyError,
+    AssertionError,  # rosbags' ROS 1 reader asserts on damaged records
+    OverflowError,
+    MemoryError,  # a damaged length field asks for gigabytes
+    UnicodeDecodeError,
 )
+"""The exceptions seen from damaged bags in the fuzz campaign; sqlite (apsw.CorruptError)
+and decompressor errors share no base with them, so the reader catches any ``Exception``
+from rosbags and names these as the known ones."""
 
 
 def sniff_ros1(head: bytes) -> bool:
@@ -89,14 +97,23 @@ def open_bag(path: Path) -> Iterator[AnyReader]:
     try:
         bag = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         bag.open()
-    except (AnyReaderError, OSError) as err:
+    except Exception as err:  # rosbags, sqlite (apsw), yaml, zstd: all mean damaged
+        hint = (
+            "; a ROS 1 bag cut short loses the index at its end: 'rosbag reindex' may recover it"
+            if "index" in str(err).lower()
+            else ""
+        )
         raise ConversionError(
-            path, f"not a readable bag (truncated or damaged?): {err}", "opening the bag"
+            path,
+            f"not a readable bag (truncated or damaged?): {type(err).__name__}: "
+            f"{str(err)[:200]}{hint}",
+            "opening the bag",
         ) from err
     try:
         yield bag
     finally:
-        bag.close()
+        with suppress(Exception):
+            bag.close()
 
 
 def bag_topics(path: Path) -> dict[str, Any]:

@@ -112,6 +112,7 @@ def load_mapping(path: str | Path) -> Mapping:
         raise ConversionError(
             path, f"unknown mapping key {unknown[0]!r} (known: {', '.join(sorted(_MAPPING_KEYS))})"
         )
+    _check_types(path, doc)
     joints, order = doc.get("joints", {}), doc.get("order", [])
     if not joints and not order:
         raise ConversionError(path, "a mapping needs [joints] (tf frames) or order (PoseArray)")
@@ -134,9 +135,48 @@ def load_mapping(path: str | Path) -> Mapping:
         model,
         (pattern,) if joints else (),
         tuple(index(j, "order") if j else None for j in order),
-        round(float(doc.get("stamp_tolerance_ms", STAMP_TOLERANCE_MS)) * 1e6),
+        round(float(doc.get("stamp_tolerance_ms", STAMP_TOLERANCE_MS)) * 1e6),  # checked above
         name=path.name,
     )
+
+
+MAX_STAMP_TOLERANCE_MS = 1000.0
+"""Largest ``stamp_tolerance_ms``: a skeleton's joint frames lie microseconds to a few ms
+apart; a second would merge separate frames of a 30 Hz tracker."""
+
+
+def _check_types(path: Path, doc: dict[str, Any]) -> None:
+    """Refuse a mapping value of the wrong type, naming its key and what it should be."""
+
+    def fail(key: str, expected: str) -> ConversionError:
+        return ConversionError(
+            path, f"{key} must be {expected}, found {type(doc[key]).__name__} {doc[key]!r}", key
+        )
+
+    for key in ("skeleton", "frame"):
+        if key in doc and not isinstance(doc[key], str):
+            raise fail(key, "a string")
+    joints = doc.get("joints", {})
+    if not isinstance(joints, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in joints.items()
+    ):
+        raise fail("joints", 'a table of frame name = "joint name" strings')
+    order = doc.get("order", [])
+    if not isinstance(order, list) or not all(isinstance(j, str) for j in order):
+        raise fail("order", 'a list of joint-name strings ("" to skip a pose)')
+    bones = doc.get("bones", [])
+    if not isinstance(bones, list) or not all(
+        isinstance(b, list) and len(b) == 2 and all(isinstance(n, str) for n in b) for b in bones
+    ):
+        raise fail("bones", 'a list of ["parent", "child"] joint-name pairs')
+    if "stamp_tolerance_ms" in doc:
+        value = doc["stamp_tolerance_ms"]
+        if (
+            not isinstance(value, int | float)
+            or isinstance(value, bool)
+            or not 0 <= value <= MAX_STAMP_TOLERANCE_MS
+        ):
+            raise fail("stamp_tolerance_ms", f"a number of ms from 0 to {MAX_STAMP_TOLERANCE_MS:g}")
 
 
 def _mapping_model(path: Path, doc: dict[str, Any], names: list[str]) -> SkeletonModel:

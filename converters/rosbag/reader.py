@@ -6,7 +6,7 @@ import hashlib
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Unpack
 
 import numpy as np
 import pyarrow as pa
@@ -18,12 +18,12 @@ from rosbags.typesys.store import Typestore
 from converters.base import (
     DEFAULT_BATCH_ROWS,
     FileReader,
+    ReaderOptions,
     describe_file,
     file_sha256,
 )
 from converters.errors import ConversionError
 from converters.rosbag.bags import (
-    _BAG_ERRORS,
     _KINDS,
     FORMAT_ROS1,
     FORMAT_ROS2,
@@ -126,8 +126,9 @@ class RosbagReader(FileReader):
         mapping: str | Path | None = None,
         fixed_frame: str | None = None,
         batch_rows: int = DEFAULT_BATCH_ROWS,
+        **options: Unpack[ReaderOptions],
     ) -> None:
-        super().__init__(path, source, batch_rows)
+        super().__init__(path, source, batch_rows, **options)
         self.requested, self.fixed_frame = topic, fixed_frame
         self.mapping = None if mapping is None else load_mapping(mapping)
         self._stack = ExitStack()
@@ -135,14 +136,13 @@ class RosbagReader(FileReader):
         self._frame = -1
         self._frame_start: int | None = None
 
-    def __enter__(self) -> Self:
-        try:
-            self._bag = self._stack.enter_context(open_bag(self.path))
-            self._setup()
-        except BaseException:
-            self._stack.close()
-            raise
-        return self
+    def _enter(self) -> None:
+        self._bag = self._stack.enter_context(open_bag(self.path))
+        self._setup()
+
+    def where(self) -> str:
+        """The message being decoded."""
+        return f"message {self._done} of {getattr(self, 'topic', 'the bag')}"
 
     def close(self) -> None:
         """Close the bag; safe to call twice."""
@@ -224,7 +224,7 @@ class RosbagReader(FileReader):
                 if item is None:
                     return
                 message = decode(item[2], item[0].msgtype)
-            except _BAG_ERRORS as err:
+            except Exception as err:
                 raise ConversionError(
                     self.path,
                     f"damaged bag: {err}",
@@ -237,7 +237,7 @@ class RosbagReader(FileReader):
         """Bytes consumed, estimated from the share of the topic's messages read."""
         return self.path.stat().st_size * min(self._done, self._total) // self._total
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
+    def _batches(self) -> Iterator[pa.RecordBatch]:
         """Rows in the order their time steps complete, ``batch_rows`` at a time."""
         rows: list[_Row] = []
         for message, bag_ns in self._messages(self._connections):
