@@ -160,8 +160,15 @@ def write_arrow(
     """Write ``batches`` into an Arrow IPC file at ``path``, atomically.
 
     ``report`` is the reader's, stored once ``batches`` is exhausted (the reader fills it
-    while it yields); pass ``reader.batches()`` or any pass-through of it.
+    while it yields); pass ``reader.batches()`` or any pass-through of it. Temp files a
+    killed earlier write left are removed first and noted in ``report``.
     """
+    removed = remove_stale_temp_files(path)
+    if removed:
+        report.notes.append(
+            f"removed {len(removed)} temporary file(s) an interrupted earlier write of "
+            f"{Path(path).name} left: {', '.join(p.name for p in removed)}"
+        )
     try:
         with atomic_path(path) as tmp, ipc.new_file(tmp, schema) as writer:
             # The trailing batch is a zero-row slice of the last one: IPC files allow one

@@ -423,14 +423,18 @@ class RowTextReader(TextReader):
         self._frame = -1
         self.partial_row: int | None = None
 
-    def drop_partial(self, lines: list[str], numbers: list[int], missing: int = 1) -> None:
+    def drop_partial(self, lines: list[str], numbers: list[int], missing: int = 1,
+                     announced: int | None = None) -> None:  # fmt: skip
         """Refuse the chunk's last line when it is the file's partial last row, or with
         ``allow_truncated`` drop it from ``lines`` and ``numbers`` and note the truncation
-        (``missing``: records the file lacks, the partial one included)."""
+        (``missing``: records the file lacks, the partial one included; ``announced``: the
+        records the header says the file holds)."""
         if self.partial_row is None or not numbers or numbers[-1] != self.partial_row:
             return
+        of = "" if announced is None else f" of the {announced} its header announces"
         self.truncated(
-            f"file ends inside line {self.partial_row} (no line end): a partial row",
+            f"file ends inside line {self.partial_row} (no line end), a partial row, after "
+            f"{self.report.records - 1} complete records{of}",
             missing,
             f"line {self.partial_row}",
         )

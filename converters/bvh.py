@@ -416,7 +416,9 @@ class BvhReader(RowTextReader):
                 raise self.error(f"data after the last of the {self.n_frames} frames the "
                                  "header announces", numbers[self.n_frames - done])  # fmt: skip
             if done + len(lines) < self.n_frames:  # acts on the file's last line only
-                self.drop_partial(lines, numbers, self.n_frames - done - len(lines) + 1)
+                self.drop_partial(
+                    lines, numbers, self.n_frames - done - len(lines) + 1, self.n_frames
+                )
             if lines:
                 values = parse_numbers(self, lines, numbers.__getitem__,
                                        self.hierarchy.n_channels, " ")  # fmt: skip

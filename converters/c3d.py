@@ -13,6 +13,7 @@ output is still written a batch at a time.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Unpack
@@ -89,7 +90,7 @@ class C3dReader(FileReader):
                 self.path, f"point rate {self.rate_hz} is not positive", "POINT:RATE"
             )
         self.first_frame = int(c3d["header"]["points"]["first_frame"])
-        self._check_length(c3d)
+        self._check_length()
         self._note_analogs(c3d)
         model = model_from_names(
             f"c3d:{self.path.stem}", _unique(labels[: self.points.shape[1]]), []
@@ -106,19 +107,23 @@ class C3dReader(FileReader):
         )
         self.schema = make_schema(self.meta, extra=self.extra_type)
 
-    def _check_length(self, c3d: dict[str, Any]) -> None:
-        """The header's frame range (first to last frame) against the frames the file holds:
-        ezc3d silently returns only the complete frames of a truncated file."""
-        header = c3d["header"]["points"]
-        announced = int(header["last_frame"]) - int(header["first_frame"]) + 1
-        held = int(self.points.shape[2])
+    def _check_length(self) -> None:
+        """The raw header's frame range against the frames the file's size holds. ezc3d
+        returns only the complete frames of a truncated file and rewrites its header and
+        parameters to match, so the announced count is read from the file itself."""
+        layout = raw_layout(self.path)
+        if layout is None:
+            return
+        announced, complete = layout
+        held = min(int(self.points.shape[2]), complete)
         if held < announced:
             self.truncated(
-                f"the file holds {held} complete frames of the {announced} its header announces "
-                f"(frames {header['first_frame']}-{header['last_frame']})",
+                f"file ends after {held} complete frames of the {announced} its header announces",
                 announced - held,
                 f"byte {self.path.stat().st_size} (end of file)",
             )
+            self.points = self.points[:, :, :held]
+            self.residuals = self.residuals[:, :held]
 
     def _note_analogs(self, c3d: dict[str, Any]) -> None:
         analog = c3d["parameters"].get("ANALOG", {})
@@ -166,6 +171,33 @@ class C3dReader(FileReader):
                     fields=list(self.extra_type),
                 ),
             )
+
+
+def raw_layout(path: Path) -> tuple[int, int] | None:
+    """(frames the header announces, complete frames the file's size holds), from the raw
+    512-byte header: words 2-5 (points, analog values per frame, first and last frame),
+    7-8 (scale: negative means float storage) and 9 (data start block). None when the
+    header cannot say (a count beyond its 16 bits, a big-endian or unreadable header)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+            fh.seek((head[0] - 1) * 512 + 3 if head else 0)
+            processor = fh.read(1)
+        size = path.stat().st_size
+    except OSError:
+        return None
+    if len(head) < 512 or processor not in (b"\x54", b"\x55"):  # Intel, DEC: little-endian
+        return None
+    points, analogs, first, last = struct.unpack_from("<4H", head, 2)
+    (scale,) = struct.unpack_from("<f", head, 12)
+    (data_start,) = struct.unpack_from("<H", head, 16)
+    if last == 0xFFFF or last < first or data_start == 0:
+        return None
+    value_bytes = 4 if scale < 0 else 2
+    frame_bytes = (points * 4 + analogs) * value_bytes
+    if frame_bytes == 0:
+        return None
+    return last - first + 1, max(size - (data_start - 1) * 512, 0) // frame_bytes
 
 
 def _unique(labels: list[str]) -> list[str]:

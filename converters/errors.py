@@ -20,9 +20,10 @@ class ConversionError(Exception):
     def __init__(self, path: str | Path | None, message: str, where: str | None = None) -> None:
         self.path = None if path is None else Path(path)
         self.where = where
-        self.message = message
+        # One line whatever a library's message holds (rosbags quotes whole definitions).
+        self.message = " ".join(message.split())
         parts = [str(self.path)] if self.path is not None else []
         if where:
             parts.append(where)
-        parts.append(message)
+        parts.append(self.message)
         super().__init__(": ".join(parts))

@@ -161,7 +161,7 @@ class MotiveCsvReader(RowTextReader):
         for lines, numbers in self.line_chunks():
             partial = self.partial_row is not None and numbers[-1:] == [self.partial_row]
             if partial and (self.expected is None or self.report.records < self.expected):
-                self.drop_partial(lines, numbers, self._missing() + 1)
+                self.drop_partial(lines, numbers, self._missing() + 1, self.expected)
                 self._noted = True
             if not lines:
                 continue

@@ -213,7 +213,10 @@ def fixed_list_array(values: np.ndarray, list_type: pa.DataType) -> pa.Array:
     while isinstance(inner, pa.FixedSizeListType):
         chain.append(inner)
         inner = inner.value_type
-    flat = np.ascontiguousarray(values, dtype=inner.to_pandas_dtype()).reshape(-1)
+    # A float64 beyond float32 becomes inf here, silently: the bounds check that every
+    # reader applies to its batches then sets that joint not tracked and counts it.
+    with np.errstate(over="ignore", invalid="ignore"):
+        flat = np.ascontiguousarray(values, dtype=inner.to_pandas_dtype()).reshape(-1)
     arr: pa.Array = pa.array(flat, type=inner)
     for level in reversed(chain):
         arr = pa.FixedSizeListArray.from_arrays(arr, type=level)
