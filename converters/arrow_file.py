@@ -203,7 +203,7 @@ class ArrowReader(FileReader):
     def __init__(self, path: str | Path, source: str | None = None,
                  **options: Unpack[ReaderOptions]) -> None:  # fmt: skip
         super().__init__(path, source, **options)
-        self.source = source  # rows keep their stored source name
+        self.source = source  # type: ignore[assignment]  # rows keep their stored source
         self._file: ipc.RecordBatchFileReader | None = None
 
     def _enter(self) -> None:

@@ -9,6 +9,7 @@ every input record as converted or dropped with a reason.
 from __future__ import annotations
 
 import hashlib
+import io
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -311,7 +312,7 @@ class TextReader(FileReader):
 
     def position(self) -> int:
         """Bytes read from the file so far; ahead of the parser by at most one buffer."""
-        return self._file.buffer.tell() if self._file is not None else 0
+        return self._file.buffer.tell() if isinstance(self._file, io.TextIOWrapper) else 0
 
     def readline(self) -> str | None:
         """The next line without its newline, or None at end of file; counts lines."""

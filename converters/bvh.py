@@ -125,7 +125,8 @@ def forward_kinematics(
         else:
             base = glob[:, parent]
             positions[:, j] = positions[:, parent] + (base @ local[..., None])[..., 0]
-        glob[:, j] = base if rotations[j] is None else base @ rotations[j]
+        rotation = rotations[j]
+        glob[:, j] = base if rotation is None else base @ rotation
     return positions, glob
 
 
@@ -139,7 +140,7 @@ def quaternions(rotations: np.ndarray) -> np.ndarray:
     q[..., 1] = np.copysign(q[..., 1], m[..., 2, 1] - m[..., 1, 2])
     q[..., 2] = np.copysign(q[..., 2], m[..., 0, 2] - m[..., 2, 0])
     q[..., 3] = np.copysign(q[..., 3], m[..., 1, 0] - m[..., 0, 1])
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.asarray(q / np.linalg.norm(q, axis=-1, keepdims=True))
 
 
 @dataclass(frozen=True)
@@ -167,7 +168,7 @@ class Hierarchy:
     def rest_positions(self) -> np.ndarray:
         """``(J, 3)`` joint positions of the rest pose (offsets only), file units."""
         offsets = [np.array(j.offset) for j in self.joints]
-        return forward_kinematics(self.parents, offsets, [None] * len(offsets), 1)[0][0]
+        return np.asarray(forward_kinematics(self.parents, offsets, [None] * len(offsets), 1)[0][0])
 
     def forward_kinematics(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global positions ``(F, J, 3)`` (file units) and rotations of ``(F, channels)``."""

@@ -56,7 +56,8 @@ class C3dReader(FileReader):
     ) -> None:  # fmt: skip
         super().__init__(path, source, batch_rows, **options)
         self._done = 0
-        self.points = self.residuals = np.empty(0)
+        self.points: np.ndarray = np.empty(0)
+        self.residuals: np.ndarray = np.empty(0)
 
     def where(self) -> str:
         """The frame being converted."""

@@ -49,7 +49,7 @@ class KinectCsvReader(RowTextReader):
         if len(frames) and frames[0] == last_frame:
             index[: counts[0]] += seen
         self._carry = (int(frames[-1]), int(index[-1]) + 1) if len(frames) else self._carry
-        return index
+        return np.asarray(index)
 
     def _batches(self) -> Iterator[pa.RecordBatch]:
         """Batches of ``batch_rows`` lines; bodies of one timestamp get ids 0, 1, ...

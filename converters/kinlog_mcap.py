@@ -215,7 +215,7 @@ def _nested_numpy(array: pa.Array) -> np.ndarray:
     while pa.types.is_fixed_size_list(values.type):
         sizes.append(values.type.list_size)
         values = values.flatten()  # flatten() honours slice offsets, .values does not
-    return values.to_numpy(zero_copy_only=False).reshape(len(array), *sizes)
+    return np.asarray(values.to_numpy(zero_copy_only=False)).reshape(len(array), *sizes)
 
 
 def _json_values(array: pa.Array) -> list[Any]:
@@ -229,14 +229,14 @@ def _json_values(array: pa.Array) -> list[Any]:
             dict(zip(children, row, strict=True)) for row in zip(*children.values(), strict=True)
         ]
     if pa.types.is_dictionary(array.type):
-        return array.dictionary_decode().to_pylist()
+        return list(array.dictionary_decode().to_pylist())
     values = _nested_numpy(array)
     if values.dtype.kind != "f":
-        return values.tolist()
+        return list(values.tolist())
     wide = values.astype(np.float64)  # exact for float32: its repr reads back to the same float
     out = wide.astype(object)
     out[np.isnan(wide)] = None
-    return out.tolist()
+    return list(out.tolist())
 
 
 def _arrow_values(values: list[Any], dtype: pa.DataType) -> pa.Array:
@@ -476,7 +476,7 @@ class KinlogMcapWriter:
     ) -> None:
         try:
             if exc is None:
-                self._mcap.finish()
+                self._mcap.finish()  # type: ignore[no-untyped-call]
         finally:
             self._stack.__exit__(exc_type, exc, tb)
 
@@ -509,7 +509,7 @@ class KinlogMcapReader(FileReader):
         **options: Unpack[ReaderOptions],
     ) -> None:
         super().__init__(path, source, batch_rows, **options)
-        self.source = source  # rows keep their stored source name: the round trip is exact
+        self.source = source  # type: ignore[assignment]  # rows keep their stored source
         self.requested = topic
         self._done = 0
         self._total = 1

@@ -291,7 +291,7 @@ def _joint_values(data: pa.RecordBatch | pa.Table, name: str, width: int) -> np.
             arr.reshape((len(chunk), n_joints, width) if width else (len(chunk), n_joints))
         )
     if len(views) == 1:
-        return views[0]
+        return np.asarray(views[0])
     if not views:
         return np.empty((0, n_joints, width) if width else (0, n_joints))
     return np.concatenate(views)  # a multi-chunk table cannot be one view; one copy here

@@ -189,4 +189,4 @@ def _mapping_model(path: Path, doc: dict[str, Any], names: list[str]) -> Skeleto
     bones = [tuple(b) for b in doc.get("bones", [])]
     if any(len(b) != 2 or b[0] not in unique or b[1] not in unique for b in bones):
         raise ConversionError(path, "bones must be pairs of the mapping's joint names", "bones")
-    return model_from_names(f"ros:{path.stem}", unique, bones)  # type: ignore[arg-type]
+    return model_from_names(f"ros:{path.stem}", unique, bones)
