@@ -24,7 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from converters.base import RowTextReader, describe_file
-from converters.bounds import float_ns
+from converters.bounds import TIMESTAMP_LIMIT_NS, float_ns
 from converters.schema import (
     NOT_TRACKED,
     TRACKED,
@@ -217,9 +217,12 @@ class MotiveCsvReader(RowTextReader):
         return self.error("malformed data rows", numbers[0])
 
     def _frames(self, column: np.ndarray, numbers: list[int]) -> np.ndarray:
-        bad = np.flatnonzero(~np.isfinite(column) | (column != np.round(column)))
+        bad = np.flatnonzero(~(np.abs(column) <= TIMESTAMP_LIMIT_NS) | (column != np.round(column)))
         if bad.size:
-            raise self.error(f"frame number {column[bad[0]]!r} is not an integer", numbers[bad[0]])
+            raise self.error(
+                f"frame number {column[bad[0]]!r} is not an integer within +-2**62",
+                numbers[bad[0]],
+            )
         return column.astype(np.int64)
 
     def _batch(self, values: np.ndarray, frames: np.ndarray) -> pa.RecordBatch:
