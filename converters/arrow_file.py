@@ -120,7 +120,8 @@ def _sigterm_as_exit() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if signal.getsignal(signal.SIGTERM) is exit_on_term:  # not replaced meanwhile
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextmanager
