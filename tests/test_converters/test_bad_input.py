@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -393,3 +394,49 @@ def test_orientations_of_another_take_warn_with_a_count(shared_data: Path) -> No
     _, report = convert(positions, orientations=folder / "set01_sub_orientations_3d.csv")
     warning = [n for n in report.notes if n.startswith("warning:")]
     assert len(warning) == 1 and f"none of the {lines} position rows" in warning[0], report.notes
+
+
+def _sweep(path: Path, folder: Path, options: dict[str, object], points: int = 120) -> Counter[str]:
+    """Overwrite 4 bytes at ``points`` evenly spaced offsets of ``path``; each mutant must
+    convert to valid states or raise ConversionError. The causes of the errors, by type."""
+    data = path.read_bytes()
+    causes: Counter[str] = Counter()
+    for at in range(16, len(data) - 4, max((len(data) - 20) // points, 1)):
+        bad = folder / f"bad{path.suffix}"
+        bad.write_bytes(data[:at] + b"\xff\x7f\x00\xfe" + data[at + 4 :])
+        try:
+            table, _ = convert(bad, **options)
+        except ConversionError as err:
+            assert str(err).startswith(str(bad)) and "\n" not in str(err)
+            causes[type(err.__cause__).__name__] += 1
+            continue
+        assert np.isin(tracking_array(table), (0, 1, 2)).all()
+    return causes
+
+
+@pytest.mark.parametrize("kind", ["ros1_lz4", "ros2_sqlite3", "ros2_mcap", "kinlog_mcap"])
+def test_damaged_binary_files_raise_only_conversion_errors(tmp_path: Path, kind: str) -> None:
+    """ROS 1 (AssertionError, KeyError), ROS 2 (apsw.CorruptError, MemoryError,
+    UnicodeDecodeError) and kinlog MCAP (ZstdError) used to escape as tracebacks."""
+    from converters.kinlog_mcap import KinlogMcapWriter
+    from kinlog.samples import wave_motion, write_ros_bag
+
+    motion = wave_motion(8, n_bodies=2)
+    if kind == "ros1_lz4":
+        path = tmp_path / "g.bag"
+        write_ros_bag(path, motion, "openni_tf", compression="lz4")
+    else:
+        storage = "sqlite3" if kind == "ros2_sqlite3" else "mcap"
+        folder = tmp_path / "bag"
+        write_ros_bag(folder, motion, "azure_markers", ros=2, storage=storage)
+        path = next(p for p in folder.iterdir() if p.suffix in (".db3", ".mcap"))
+        if kind == "kinlog_mcap":
+            table, _ = convert(path)
+            path = tmp_path / "k.mcap"
+            with KinlogMcapWriter(path) as writer:
+                stream = writer.add_stream("k", table.schema)
+                for batch in table.to_batches():
+                    writer.write(stream, batch)
+    assert convert(path)[0].num_rows > 0  # the undamaged file converts
+    causes = _sweep(path, tmp_path, {}, points=20)
+    assert sum(causes.values()) > 0

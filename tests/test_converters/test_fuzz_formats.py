@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import SHARED_DATA
 from fuzzing import Seed, build_seeds, campaign
 
-MUTANTS_PER_SEED = 30  # about 20 s in all; the benchmark runs hundreds
+MUTANTS_PER_SEED = 24  # about 15 s in all (unloaded); the benchmark runs hundreds
 
 
 @pytest.fixture(scope="module")
