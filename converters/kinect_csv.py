@@ -12,9 +12,10 @@ from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.csv as pa_csv
 
 from converters.base import RowTextReader, describe_file, integer_column, parse_numbers
-from converters.bounds import scaled_ns
+from converters.bounds import TIMESTAMP_LIMIT_NS, scaled_ns
 from converters.schema import build_batch, make_schema
 from converters.skeletons import KINECT_V2
 
@@ -22,6 +23,9 @@ FORMAT = "kinect_v2_csv"
 RATE_HZ = 30.0
 TICK_NS = 100  # KinectReader writes TimeSpan ticks
 _N_FIELDS = 1 + 4 * KINECT_V2.n_joints
+# Column names for pyarrow's CSV reader: the fields, then the empty cell after the trailing
+# comma.
+_NAMES = [f"f{i}" for i in range(_N_FIELDS + 1)]
 
 
 def sniff(head: str) -> bool:
@@ -54,40 +58,127 @@ class KinectCsvReader(RowTextReader):
     def _batches(self) -> Iterator[pa.RecordBatch]:
         """Batches of ``batch_rows`` lines; bodies of one timestamp get ids 0, 1, ...
 
-        Every row ends with a comma, so a last line without its newline is complete only
-        when it still ends with one; else it is the row the file was cut in."""
+        Numbers are parsed by pyarrow's CSV reader (C++, a block at a time). Anything it
+        does not take as a clean block of 102-field rows (a short row, a word, non-UTF-8,
+        a NaN, a bad state, a file not ending in a newline), the line-by-line path takes
+        over from the first row of the block, so errors name the same line as before."""
+        done = 0
+        if self._ends_with_newline():
+            for values in self._arrow_blocks():
+                if not self._clean(values):
+                    break
+                for start in range(0, len(values), self.batch_rows):
+                    chunk = values[start : start + self.batch_rows]
+                    self.report.records += len(chunk)
+                    self.line_no = self.report.records  # approximate: blank lines uncounted
+                    yield self._batch(chunk, None)
+                done += len(values)
+            else:
+                if self._fast_complete:
+                    return
+        yield from self._line_batches(skip=done)
+
+    _fast_complete = False  # pyarrow read the whole file
+
+    def _ends_with_newline(self) -> bool:
+        size = self.path.stat().st_size
+        if size == 0:
+            return True
+        with open(self.path, "rb") as fh:
+            fh.seek(size - 1)
+            return fh.read(1) == b"\n"
+
+    def _arrow_blocks(self) -> Iterator[np.ndarray]:
+        """(rows, 101) float64 blocks from pyarrow's streaming CSV reader; stops at the
+        first block it cannot parse (the line path then names the error)."""
+        assert self._file is not None
+        try:
+            reader = pa_csv.open_csv(
+                self._file.buffer,
+                read_options=pa_csv.ReadOptions(column_names=_NAMES, block_size=1 << 22),
+                parse_options=pa_csv.ParseOptions(quote_char=False),
+                convert_options=pa_csv.ConvertOptions(
+                    column_types=dict.fromkeys(_NAMES[:-1], pa.float64()),
+                    include_columns=_NAMES[:-1],
+                ),
+            )
+        except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
+            return
+        while True:
+            try:
+                block = reader.read_next_batch()
+            except StopIteration:
+                self._fast_complete = True
+                return
+            except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
+                return
+            if block.num_rows == 0:
+                continue
+            if any(col.null_count for col in block.columns):
+                return
+            yield np.column_stack([col.to_numpy() for col in block.columns])
+
+    def _clean(self, values: np.ndarray) -> bool:
+        """True when the block needs no error: finite values, integral timestamps in
+        range, states 0-2 (else the line path names the offending line)."""
+        ts = values[:, 0]
+        return bool(
+            np.isfinite(values).all()
+            and (np.abs(ts) <= TIMESTAMP_LIMIT_NS // TICK_NS).all()
+            and (ts == np.round(ts)).all()
+            and np.isin(values[:, 4::4], (0, 1, 2)).all()
+        )
+
+    def _line_batches(self, skip: int) -> Iterator[pa.RecordBatch]:
+        """The line-by-line path, from the start of the file, past ``skip`` data rows the
+        fast path already converted."""
+        assert self._file is not None
+        self._file.seek(0)
+        self.line_no = 0
+        self.report.records = 0
         for lines, numbers in self.line_chunks(
             strip=",", complete=lambda raw: raw.rstrip().endswith(",")
         ):
+            if skip:
+                drop = min(skip, len(lines))
+                del lines[:drop], numbers[:drop]
+                skip -= drop
             self.drop_partial(lines, numbers)
             if not lines:
                 continue
             values = parse_numbers(self, lines, numbers.__getitem__, _N_FIELDS, ",")
-            ticks = integer_column(self, values[:, 0], numbers, "timestamp")
-            joints = values[:, 1:].reshape(len(lines), KINECT_V2.n_joints, 4)
-            tracking = joints[:, :, 3]
-            bad = np.argwhere(~np.isin(tracking, (0, 1, 2)))
-            if bad.size:
-                row, joint = bad[0]
-                raise self.error(
-                    f"tracking state {tracking[row, joint]:g} of joint "
-                    f"{KINECT_V2.joints[joint]} is not 0, 1 or 2",
-                    numbers[row],
-                )
-            frames = self.frame_numbers(ticks)
-            self.report.rows += len(lines)
-            yield build_batch(
-                self.schema,
-                self.source,
-                frame=frames,
-                device_timestamp_ns=scaled_ns(
-                    ticks,
-                    TICK_NS,
-                    "timestamp (ticks)",
-                    self.path,
-                    f"lines {numbers[0]}-{numbers[-1]}",
-                ),
-                body_id=self._index_within_frame(frames),
-                positions=joints[:, :, :3],
-                tracking_state=tracking,
+            yield self._batch(values, numbers)
+
+    def _batch(self, values: np.ndarray, numbers: list[int] | None) -> pa.RecordBatch:
+        """A batch from parsed rows; ``numbers`` (their lines) name errors, when known."""
+        rows = len(values)
+        if numbers is None:
+            numbers = list(range(self.line_no - rows + 1, self.line_no + 1))
+        ticks = integer_column(self, values[:, 0], numbers, "timestamp")
+        joints = values[:, 1:].reshape(rows, KINECT_V2.n_joints, 4)
+        tracking = joints[:, :, 3]
+        bad = np.argwhere(~np.isin(tracking, (0, 1, 2)))
+        if bad.size:
+            row, joint = bad[0]
+            raise self.error(
+                f"tracking state {tracking[row, joint]:g} of joint "
+                f"{KINECT_V2.joints[joint]} is not 0, 1 or 2",
+                numbers[row],
             )
+        frames = self.frame_numbers(ticks)
+        self.report.rows += rows
+        return build_batch(
+            self.schema,
+            self.source,
+            frame=frames,
+            device_timestamp_ns=scaled_ns(
+                ticks,
+                TICK_NS,
+                "timestamp (ticks)",
+                self.path,
+                f"lines {numbers[0]}-{numbers[-1]}",
+            ),
+            body_id=self._index_within_frame(frames),
+            positions=joints[:, :, :3],
+            tracking_state=tracking,
+        )

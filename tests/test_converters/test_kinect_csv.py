@@ -74,3 +74,32 @@ def test_bad_input_names_line(tmp_path: Path, text: str, line: int, words: str) 
     path.write_text(text)
     with pytest.raises(ConversionError, match=f"line {line}: .*{words}"):
         read(path)
+
+
+@pytest.mark.parametrize("name", ["KinectReader_joints.csv", "Ges01_wavehand.csv"])
+def test_pyarrow_fast_path_equals_the_line_path(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch, name: str
+) -> None:
+    """The fast path (pyarrow's CSV reader) reads the real files whole, and gives the
+    table the line-by-line path gives."""
+    path = shared_data / "kinect-v2-csv" / name
+    with KinectCsvReader(path, batch_rows=100) as reader:
+        fast = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert reader._fast_complete
+        fast_report = reader.report.to_dict()
+    monkeypatch.setattr(KinectCsvReader, "_ends_with_newline", lambda self: False)
+    with KinectCsvReader(path, batch_rows=100) as reader:
+        slow = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert not reader._fast_complete
+        assert reader.report.to_dict() == fast_report
+    assert fast.equals(slow)
+
+
+def test_fast_path_hands_over_at_the_bad_block(tmp_path: Path) -> None:
+    """Rows before a bad one convert; the error names the bad row's line, blank lines
+    counted, as the line path does."""
+    good = "100" + ",0.1,0.2,0.3,2" * 25 + ",\n"
+    path = tmp_path / "late.csv"
+    path.write_text(good * 3 + "\n" + good.replace(",2,", ",nan,", 1))
+    with pytest.raises(ConversionError, match="line 5: "):
+        read(path)
