@@ -26,6 +26,7 @@ _N_FIELDS = 1 + 4 * KINECT_V2.n_joints
 # Column names for pyarrow's CSV reader: the fields, then the empty cell after the trailing
 # comma.
 _NAMES = [f"f{i}" for i in range(_N_FIELDS + 1)]
+_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
 
 
 def sniff(head: str) -> bool:
@@ -89,34 +90,45 @@ class KinectCsvReader(RowTextReader):
             return fh.read(1) == b"\n"
 
     def _arrow_blocks(self) -> Iterator[np.ndarray]:
-        """(rows, 101) float64 blocks from pyarrow's streaming CSV reader; stops at the
-        first block it cannot parse (the line path then names the error)."""
-        assert self._file is not None
-        try:
-            reader = pa_csv.open_csv(
-                self._file.buffer,
-                read_options=pa_csv.ReadOptions(column_names=_NAMES, block_size=1 << 22),
-                parse_options=pa_csv.ParseOptions(quote_char=False),
-                convert_options=pa_csv.ConvertOptions(
-                    column_types=dict.fromkeys(_NAMES[:-1], pa.float64()),
-                    include_columns=_NAMES[:-1],
-                ),
-            )
-        except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
-            return
-        while True:
-            try:
-                block = reader.read_next_batch()
-            except StopIteration:
-                self._fast_complete = True
-                return
-            except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
-                return
-            if block.num_rows == 0:
-                continue
-            if any(col.null_count for col in block.columns):
-                return
-            yield np.column_stack([col.to_numpy() for col in block.columns])
+        """(rows, 101) float64 blocks, pyarrow's CSV parser on a few MB of whole lines at a
+        time (memory stays bounded by the block); stops at the first block it cannot
+        parse (the line path then names the error)."""
+        options = {
+            "read_options": pa_csv.ReadOptions(column_names=_NAMES),
+            "parse_options": pa_csv.ParseOptions(quote_char=False),
+            "convert_options": pa_csv.ConvertOptions(
+                column_types=dict.fromkeys(_NAMES[:-1], pa.float64()),
+                include_columns=_NAMES[:-1],
+            ),
+        }
+        with open(self.path, "rb") as fh:
+            pending = b""
+            while True:
+                data = fh.read(_FAST_BLOCK)
+                self._fast_pos = fh.tell()
+                text = pending + data
+                cut = text.rfind(b"\n") + 1 if data else len(text)
+                text, pending = text[:cut], text[cut:]
+                if text.strip():
+                    try:
+                        table = pa_csv.read_csv(pa.py_buffer(text), **options)
+                    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
+                        return
+                    if any(col.null_count for col in table.columns):
+                        return
+                    if table.num_rows:
+                        yield np.column_stack(
+                            [col.to_numpy() for col in table.combine_chunks().columns]
+                        )
+                if not data:
+                    self._fast_complete = True
+                    return
+
+    def position(self) -> int:
+        """Bytes read so far, by whichever path is reading."""
+        return max(super().position(), self._fast_pos)
+
+    _fast_pos = 0
 
     def _clean(self, values: np.ndarray) -> bool:
         """True when the block needs no error: finite values, integral timestamps in

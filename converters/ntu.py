@@ -12,10 +12,11 @@ parser a batch at a time.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from converters.base import TextReader, describe_file, parse_numbers
 from converters.schema import build_batch, fixed_list_array, make_schema
@@ -106,12 +107,87 @@ class NtuReader(TextReader):
         return value
 
     def _batches(self) -> Iterator[pa.RecordBatch]:
-        """One batch per ``batch_rows`` bodies; frames with no body add no row.
+        """One batch per ``batch_rows`` bodies at most; frames with no body add no row.
+
+        The fast path (:meth:`_fast_batches`) parses blocks of lines with pyarrow; at the
+        first block it cannot take as clean, complete frames the line-by-line path takes
+        over from that block's first frame, so errors (and truncation) are reported by the
+        same code, naming the same line, as before."""
+        frame, line = 0, 2
+        text_line = self.line_no  # where the text file stands (the fast path reads its own)
+        if self._ends_with_newline():
+            frame, line = yield from self._fast_batches()
+            if self._fast_complete:
+                return
+        self.line_no = text_line
+        while self.line_no < line - 1:  # the line path resumes at a frame's first line
+            if self.readline() is None:
+                break
+        yield from self._line_batches(frame)
+
+    _fast_complete = False  # the fast path read the whole file
+    _fast_pos = 0  # bytes the fast path has read
+
+    def position(self) -> int:
+        """Bytes read so far, by whichever path is reading."""
+        return max(super().position(), self._fast_pos)
+
+    def _ends_with_newline(self) -> bool:
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as fh:
+            fh.seek(max(size - 1, 0))
+            return fh.read(1) == b"\n"
+
+    def _fast_batches(self) -> Generator[pa.RecordBatch, None, tuple[int, int]]:
+        """Batches from pyarrow-parsed blocks of whole frames; returns (frame, line) where
+        it stopped: the first frame it did not convert and that frame's first line."""
+        frame, line = 0, 2  # line 1 holds the frame count
+        with open(self.path, "rb") as fh:
+            fh.readline()
+            carry: pa.Array = pa.array([], pa.string())
+            pending = b""
+            while True:
+                data = fh.read(_FAST_BLOCK)
+                self._fast_pos = fh.tell()
+                text = pending + data
+                cut = text.rfind(b"\n") + 1 if data else len(text)
+                text, pending = text[:cut], text[cut:]
+                try:
+                    block = _lines(text.decode("utf-8"))
+                except UnicodeDecodeError:
+                    return frame, line
+                lines = pa.concat_arrays([carry, block]) if len(carry) else block
+                try:
+                    frames, info, body_ids, values, used, empty = _parse_frames(
+                        lines, frame, self.n_frames
+                    )
+                except (_NotClean, pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
+                    return frame, line
+                self.report.records += used[1]
+                if empty:
+                    self.report.dropped["frame with no body"] += empty
+                for start in range(0, len(frames), self.batch_rows):
+                    stop = start + self.batch_rows
+                    yield self._build(frames[start:stop], info[start:stop], body_ids[start:stop],
+                                      values[start:stop])  # fmt: skip
+                frame += used[1]
+                line += used[0]
+                self.line_no = line - 1
+                carry = lines.slice(used[0])
+                if not data:
+                    break
+        if frame < self.n_frames or any(pc.utf8_trim_whitespace(carry).to_pylist()):
+            return frame, line  # truncated, or data after the last frame: the line path says
+        self._fast_complete = True
+        return frame, line
+
+    def _line_batches(self, first: int) -> Iterator[pa.RecordBatch]:
+        """The line-by-line path, from frame ``first`` (the file at its first line).
 
         A file that ends before the frame count of line 1 is truncated: refused, or with
         ``allow_truncated`` its complete frames converted (the cut frame dropped whole)."""
         chunk = _Chunk()
-        for frame in range(self.n_frames):
+        for frame in range(first, self.n_frames):
             start = len(chunk)
             try:
                 n_bodies = self._int(self.readline(), f"body count of frame {frame}")
@@ -188,17 +264,26 @@ class NtuReader(TextReader):
             body, joint = bad[0]
             raise self.error(f"tracking state {tracking[body, joint]:g} is not 0, 1 or 2",
                              chunk.joint_line_nos[body] + joint)  # fmt: skip
-        info = np.array(chunk.info, dtype=np.float64)
-        self.report.rows += rows
-        frames = np.array(chunk.frames, dtype=np.int64)
+        return self._build(
+            np.array(chunk.frames, dtype=np.int64),
+            np.array(chunk.info, dtype=np.float64),
+            np.array([int(i[0]) for i in chunk.info], dtype=np.int64),
+            values,
+        )
+
+    def _build(self, frames: np.ndarray, info: np.ndarray, body_ids: np.ndarray,
+               values: np.ndarray) -> pa.RecordBatch:  # fmt: skip
+        """A batch of bodies: frame numbers, info fields (float64, body id inexact),
+        exact body ids and joint values (bodies, 25, 12)."""
+        self.report.rows += len(frames)
         return build_batch(
             self.schema,
             self.source,
             frame=frames,
             device_timestamp_ns=frames * 1_000_000_000 // int(RATE_HZ),
-            body_id=np.array([int(i[0]) for i in chunk.info], dtype=np.int64),
+            body_id=body_ids,
             positions=values[:, :, 0:3],
-            tracking_state=tracking,
+            tracking_state=values[:, :, 11],
             orientations=values[:, :, 7:11],
             extra=_extra(info, values),
         )
@@ -211,6 +296,87 @@ class NtuReader(TextReader):
                 raise self.error(
                     f"data after the last of the {self.n_frames} frames the header announces"
                 )
+
+
+_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
+
+
+def _lines(text: str) -> pa.Array:
+    """The lines of ``text`` (which ends with a newline, or is empty) as an Arrow string
+    array, without their line ends (LF or CRLF), split in C++."""
+    if not text:
+        return pa.array([], pa.string())
+    lines = pc.list_flatten(pc.split_pattern(pa.array([text], pa.string()), "\n"))
+    lines = lines.slice(0, len(lines) - 1)  # the empty piece after the last newline
+    return pc.utf8_rtrim(lines, characters="\r") if "\r" in text else lines
+
+
+class _NotClean(Exception):
+    """A block the fast path leaves to the line path (which names the error)."""
+
+
+def _parse_frames(
+    lines: pa.Array, first_frame: int, n_frames: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[int, int], int]:
+    """The complete frames at the start of ``lines`` (an Arrow array of the file's lines),
+    parsed by Arrow's string kernels: (frame of each body, info (bodies, 10) float64, exact
+    body ids, joint values (bodies, 25, 12), (lines used, frames used), frames with no
+    body). Raises _NotClean for anything the line path must look at: a field count, a
+    non-integer count, a non-finite value, a state or info field out of range."""
+    n = len(lines)
+    length = np.asarray(pc.utf8_length(lines).to_numpy(zero_copy_only=False))
+    tokens = np.asarray(pc.count_substring(lines, " ").to_numpy(zero_copy_only=False)) + 1
+    tokens[length == 0] = 0
+    single = np.flatnonzero(tokens == 1)
+    counts = np.full(n, -1, dtype=np.int64)
+    counts[single] = pc.cast(lines.take(pa.array(single)), pa.int64()).to_numpy()
+    info_at: list[int] = []
+    frame_of: list[int] = []
+    i, frame, empty = 0, first_frame, 0
+    per_body = 2 + _N_JOINTS
+    while frame < n_frames and i < n:
+        bodies = int(counts[i])
+        if bodies < 0:
+            raise _NotClean
+        if i + 1 + bodies * per_body > n:
+            break  # the frame continues in the next block
+        info_at.extend(range(i + 1, i + 1 + bodies * per_body, per_body))
+        frame_of.extend([frame] * bodies)
+        empty += bodies == 0
+        i += 1 + bodies * per_body
+        frame += 1
+    at = np.array(info_at, dtype=np.int64)
+    joint_at = (at[:, None] + 2 + np.arange(_N_JOINTS)).reshape(-1)
+    if not (
+        (tokens[at] == _INFO_FIELDS).all()
+        and (counts[at + 1] == _N_JOINTS).all()
+        and (tokens[joint_at] == _JOINT_FIELDS).all()
+    ):
+        raise _NotClean
+    fields = pc.list_flatten(pc.split_pattern(lines.take(pa.array(joint_at)), " "))
+    values = np.asarray(pc.cast(fields, pa.float64()).to_numpy())
+    values = values.reshape(len(at), _N_JOINTS, _JOINT_FIELDS)
+    cells = pc.list_flatten(pc.split_pattern(lines.take(pa.array(at)), " "))
+    grid = np.asarray(cells.to_numpy(zero_copy_only=False), dtype=object).reshape(len(at), 10)
+    body_ids = np.asarray(pc.cast(pa.array(grid[:, 0], pa.string()), pa.int64()).to_numpy())
+    small = pc.cast(pa.array(grid[:, [1, 2, 3, 4, 5, 6, 9]].reshape(-1), pa.string()), pa.int64())
+    ints = np.asarray(small.to_numpy()).reshape(len(at), 7)
+    lean_cells = pa.array(grid[:, 7:9].reshape(-1), pa.string())
+    lean = np.asarray(pc.cast(lean_cells, pa.float64()).to_numpy()).reshape(len(at), 2)
+    info = np.zeros((len(at), _INFO_FIELDS))
+    info[:, 0] = body_ids
+    info[:, [1, 2, 3, 4, 5, 6, 9]] = ints
+    info[:, 7:9] = lean
+    if not (
+        np.isfinite(values).all()
+        and np.isin(values[:, :, 11], (0, 1, 2)).all()
+        and ((ints[:, 1:] >= 0) & (ints[:, 1:] <= 255)).all()
+        and ((ints[:, 0] >= 0) & (ints[:, 0] < 2**31)).all()
+        and np.isfinite(lean).all()
+    ):
+        raise _NotClean
+    return (np.array(frame_of, dtype=np.int64), info, body_ids, values,
+            (i, frame - first_frame), int(empty))  # fmt: skip
 
 
 def _extra(info: np.ndarray, values: np.ndarray) -> pa.StructArray:

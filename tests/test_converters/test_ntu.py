@@ -135,3 +135,26 @@ def test_bad_input_names_file_and_line(tmp_path: Path, edit, line: int, words: s
     assert str(path) in message
     assert f"line {line}:" in message
     assert words in message
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["S001C001P001R001A001.skeleton", "S001C001P001R001A011.skeleton",
+     "S002C001P003R001A003.skeleton"],
+)  # fmt: skip
+def test_pyarrow_fast_path_equals_the_line_path(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch, name: str
+) -> None:
+    """The fast path (Arrow string kernels) reads the real files whole, LF and CRLF, and
+    gives the table and report the line-by-line path gives."""
+    path = shared_data / "ntu" / name
+    with NtuReader(path, batch_rows=7) as reader:
+        fast = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert reader._fast_complete
+        fast_report = reader.report.to_dict()
+    monkeypatch.setattr(NtuReader, "_ends_with_newline", lambda self: False)
+    with NtuReader(path, batch_rows=7) as reader:
+        slow = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert not reader._fast_complete
+        assert reader.report.to_dict() == fast_report
+    assert fast.equals(slow)
