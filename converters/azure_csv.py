@@ -20,6 +20,7 @@ from typing import Unpack
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.csv as pa_csv
 
 from converters.base import (
     DEFAULT_BATCH_ROWS,
@@ -30,7 +31,7 @@ from converters.base import (
     integer_column,
     parse_numbers,
 )
-from converters.bounds import scaled_ns
+from converters.bounds import TIMESTAMP_LIMIT_NS, scaled_ns
 from converters.schema import (
     INFERRED,
     NOT_TRACKED,
@@ -42,6 +43,7 @@ from converters.schema import (
 from converters.skeletons import AZURE_KINECT
 
 FORMAT = "azure_kinect_csv"
+_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
 RATE_HZ = 30.0
 _J = AZURE_KINECT.n_joints
 # Azure confidence level (0 none, 1 low, 2 medium, 3 high) -> schema tracking state.
@@ -113,15 +115,107 @@ class _AzureRows(RowTextReader):
         self.ts_col, self.body_col, self.joint_cols = _column_index(self, names, self.suffixes)
 
     def rows(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]]:
-        """(timestamps in us, body ids, joint values (rows, J, len(suffixes)), line numbers)."""
+        """(timestamps in us, body ids, joint values (rows, J, len(suffixes)), line numbers).
+
+        Numbers are parsed by pyarrow's CSV reader a few MB of whole lines at a time; at the
+        first block it cannot take as clean (a short row, a word, a blank line, a NaN, a
+        timestamp that is no integer in range) the line-by-line path takes over from that
+        block's first row, so errors name the same line as before."""
+        skip = 0
+        if self._ends_with_newline():
+            for values, numbers in self._fast_blocks():
+                self.report.records += len(numbers)
+                self.line_no = numbers[-1]
+                yield self._split(values, numbers)
+                skip += len(numbers)
+            if self._fast_complete:
+                return
+        yield from self._line_rows(skip)
+
+    def _split(self, values: np.ndarray, numbers: list[int]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:  # fmt: skip
+        ts = integer_column(self, values[:, self.ts_col], numbers, "timestamp")
+        body = integer_column(self, values[:, self.body_col], numbers, "body_idx")
+        return ts, body, values[:, self.joint_cols], numbers
+
+    def _line_rows(
+        self, skip: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]]:
+        """The line-by-line path, past ``skip`` data rows the fast path already gave (the
+        text file still stands after the header)."""
+        self.report.records = 0  # recounted, skipped rows included
         for lines, numbers in self.line_chunks():
+            if skip:
+                drop = min(skip, len(lines))
+                del lines[:drop], numbers[:drop]
+                skip -= drop
             self.drop_partial(lines, numbers)
             if not lines:
                 continue
             values = parse_numbers(self, lines, numbers.__getitem__, self.n_fields, self.sep)
-            ts = integer_column(self, values[:, self.ts_col], numbers, "timestamp")
-            body = integer_column(self, values[:, self.body_col], numbers, "body_idx")
-            yield ts, body, values[:, self.joint_cols], numbers
+            yield self._split(values, numbers)
+
+    _fast_complete = False  # the fast path read the whole file
+    _fast_pos = 0
+
+    def position(self) -> int:
+        """Bytes read so far, by whichever path is reading."""
+        return max(super().position(), self._fast_pos)
+
+    def _ends_with_newline(self) -> bool:
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as fh:
+            fh.seek(max(size - 1, 0))
+            return fh.read(1) == b"\n"
+
+    def _fast_blocks(self) -> Iterator[tuple[np.ndarray, list[int]]]:
+        """(rows, fields) float64 blocks with their line numbers; stops at the first block
+        that is not clean (see :meth:`rows`)."""
+        names = [f"c{i}" for i in range(self.n_fields)]
+        options = {
+            "read_options": pa_csv.ReadOptions(column_names=names),
+            "parse_options": pa_csv.ParseOptions(delimiter=self.sep, quote_char=False),
+            "convert_options": pa_csv.ConvertOptions(
+                column_types=dict.fromkeys(names, pa.float64())
+            ),
+        }
+        limit = TIMESTAMP_LIMIT_NS // 1000
+        line = 2
+        with open(self.path, "rb") as fh:
+            fh.readline()
+            pending = b""
+            while True:
+                data = fh.read(_FAST_BLOCK)
+                self._fast_pos = fh.tell()
+                text = pending + data
+                cut = text.rfind(b"\n") + 1 if data else len(text)
+                text, pending = text[:cut], text[cut:]
+                if text:
+                    try:
+                        table = pa_csv.read_csv(pa.py_buffer(text), **options)
+                    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
+                        return
+                    if table.num_rows != text.count(b"\n") or any(
+                        col.null_count for col in table.columns
+                    ):
+                        return  # blank lines or empty cells: the line path counts lines
+                    values = np.column_stack(
+                        [col.to_numpy() for col in table.combine_chunks().columns]
+                    )
+                    ts, body = values[:, self.ts_col], values[:, self.body_col]
+                    if not (
+                        np.isfinite(values).all()
+                        and (np.abs(ts) <= limit).all()
+                        and (ts == np.round(ts)).all()
+                        and (np.abs(body) < 2.0**63).all()
+                        and (body == np.round(body)).all()
+                    ):
+                        return
+                    yield values, list(range(line, line + len(values)))
+                    line += len(values)
+                if not data:
+                    self._fast_complete = True
+                    return
 
 
 class _OrientationRows(_AzureRows):

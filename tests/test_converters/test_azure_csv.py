@@ -112,3 +112,38 @@ def test_out_of_order_needs_sorting_only_when_merging(tmp_path: Path) -> None:
     quats.write_text(path.read_text().replace("(c)", "(w)"))
     with pytest.raises(ConversionError, match="line 4: timestamp goes backwards"):
         read(path, orientations=quats)
+
+
+@pytest.mark.parametrize("device", ["master", "sub"])
+def test_pyarrow_fast_path_equals_the_line_path(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch, device: str
+) -> None:
+    """The fast path (pyarrow's CSV reader) reads the real files whole, orientations
+    merged, and gives the table and report the line-by-line path gives."""
+    folder = shared_data / "azure-dual"
+    pos, ori = (folder / f"set01_{device}_{k}_3d.csv" for k in ("positions", "orientations"))
+    with AzureCsvReader(pos, orientations=ori, batch_rows=50) as reader:
+        fast = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert reader._fast_complete
+        fast_report = reader.report.to_dict()
+    monkeypatch.setattr(AzureCsvReader, "_ends_with_newline", lambda self: False)
+    monkeypatch.setattr("converters.azure_csv._OrientationRows._ends_with_newline",
+                        lambda self: False)  # fmt: skip
+    with AzureCsvReader(pos, orientations=ori, batch_rows=50) as reader:
+        slow = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
+        assert not reader._fast_complete
+        assert reader.report.to_dict() == fast_report
+    assert fast.equals(slow)
+
+
+def test_fast_path_hands_over_at_a_blank_line(tmp_path: Path) -> None:
+    """A blank line sends the block to the line path, so a later error names its line."""
+    from converters.skeletons import AZURE_KINECT
+
+    cols = ["timestamp", "body_idx"] + [f"{j} ({s})" for j in AZURE_KINECT.joints for s in "cxyz"]
+    row = ";".join(["1000", "0"] + ["2;1.0;2.0;3.0"] * 32) + "\n"
+    bad = row.replace("2;1.0", "9;1.0", 1).replace("1000", "2000", 1)
+    path = tmp_path / "a.csv"
+    path.write_text(";".join(cols) + "\n" + row + "\n" + bad)
+    with pytest.raises(ConversionError, match="line 4: "):
+        read(path)
