@@ -15,14 +15,16 @@ output is still written a batch at a time.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Unpack
 
 import numpy as np
 import pyarrow as pa
 
-from converters.base import DEFAULT_BATCH_ROWS, FileReader, describe_file
+from converters.base import DEFAULT_BATCH_ROWS, FileReader, ReaderOptions, describe_file
+from converters.bounds import float_ns
 from converters.errors import ConversionError
 from converters.schema import (
     COORDINATES,
@@ -52,12 +54,19 @@ class C3dReader(FileReader):
     """Reads the 3D points of a C3D file into the common schema."""
 
     def __init__(
-        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS
-    ) -> None:
-        super().__init__(path, source, batch_rows)
+        self, path: str | Path, source: str | None = None, batch_rows: int = DEFAULT_BATCH_ROWS,
+        **options: Unpack[ReaderOptions],
+    ) -> None:  # fmt: skip
+        super().__init__(path, source, batch_rows, **options)
         self._done = 0
+        self.points: np.ndarray = np.empty(0)
+        self.residuals: np.ndarray = np.empty(0)
 
-    def __enter__(self) -> Self:
+    def where(self) -> str:
+        """The frame being converted."""
+        return f"frame {self._done}"
+
+    def _enter(self) -> None:
         import ezc3d
 
         try:
@@ -85,6 +94,7 @@ class C3dReader(FileReader):
                 self.path, f"point rate {self.rate_hz} is not positive", "POINT:RATE"
             )
         self.first_frame = int(c3d["header"]["points"]["first_frame"])
+        self._check_length()
         self._note_analogs(c3d)
         model = model_from_names(
             f"c3d:{self.path.stem}", _unique(labels[: self.points.shape[1]]), []
@@ -100,7 +110,24 @@ class C3dReader(FileReader):
             ]
         )
         self.schema = make_schema(self.meta, extra=self.extra_type)
-        return self
+
+    def _check_length(self) -> None:
+        """The raw header's frame range against the frames the file's size holds. ezc3d
+        returns only the complete frames of a truncated file and rewrites its header and
+        parameters to match, so the announced count is read from the file itself."""
+        layout = raw_layout(self.path)
+        if layout is None:
+            return
+        announced, complete = layout
+        held = min(int(self.points.shape[2]), complete)
+        if held < announced:
+            self.truncated(
+                f"file ends after {held} complete frames of the {announced} its header announces",
+                announced - held,
+                f"byte {self.path.stat().st_size} (end of file)",
+            )
+            self.points = self.points[:, :, :held]
+            self.residuals = self.residuals[:, :held]
 
     def _coordinates(self, c3d: dict[str, Any]) -> str:
         """The points' convention: ``KINLOG:COORDINATES`` where kinlog wrote the file (its
@@ -130,7 +157,7 @@ class C3dReader(FileReader):
         total = max(self.points.shape[-1], 1) if self.points.size else 1
         return self.path.stat().st_size * self._done // total
 
-    def batches(self) -> Iterator[pa.RecordBatch]:
+    def _batches(self) -> Iterator[pa.RecordBatch]:
         """Batches of ``batch_rows`` frames; frame numbers count from the file's first."""
         n_frames = self.points.shape[2]
         for start in range(0, n_frames, self.batch_rows):
@@ -146,7 +173,9 @@ class C3dReader(FileReader):
                 self.schema,
                 self.source,
                 frame=frames,
-                device_timestamp_ns=np.round(frames * (1e9 / self.rate_hz)).astype(np.int64),
+                device_timestamp_ns=float_ns(
+                    frames * (1e9 / self.rate_hz), "frame time", self.path
+                ),
                 body_id=np.zeros(stop - start, dtype=np.int64),
                 positions=np.where(valid[..., None], xyz * self.scale, np.nan),
                 tracking_state=np.where(valid, TRACKED, NOT_TRACKED),
@@ -155,6 +184,33 @@ class C3dReader(FileReader):
                     fields=list(self.extra_type),
                 ),
             )
+
+
+def raw_layout(path: Path) -> tuple[int, int] | None:
+    """(frames the header announces, complete frames the file's size holds), from the raw
+    512-byte header: words 2-5 (points, analog values per frame, first and last frame),
+    7-8 (scale: negative means float storage) and 9 (data start block). None when the
+    header cannot say (a count beyond its 16 bits, a big-endian or unreadable header)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+            fh.seek((head[0] - 1) * 512 + 3 if head else 0)
+            processor = fh.read(1)
+        size = path.stat().st_size
+    except OSError:
+        return None
+    if len(head) < 512 or processor not in (b"\x54", b"\x55"):  # Intel, DEC: little-endian
+        return None
+    points, analogs, first, last = struct.unpack_from("<4H", head, 2)
+    (scale,) = struct.unpack_from("<f", head, 12)
+    (data_start,) = struct.unpack_from("<H", head, 16)
+    if last == 0xFFFF or last < first or data_start == 0:
+        return None
+    value_bytes = 4 if scale < 0 else 2
+    frame_bytes = (points * 4 + analogs) * value_bytes
+    if frame_bytes == 0:
+        return None
+    return last - first + 1, max(size - (data_start - 1) * 512, 0) // frame_bytes
 
 
 def _unique(labels: list[str]) -> list[str]:
