@@ -30,7 +30,7 @@ from converters.arrow_file import write_arrow
 from converters.kinlog_mcap import KinlogMcapWriter
 from converters.registry import open_reader
 from converters.skeletons import KINECT_V2
-from kinlog import samples
+from kinlog.simulate import samples
 
 
 def line_scan_seconds(path: Path) -> float:

@@ -204,6 +204,7 @@ class NtuReader(TextReader):
                     f"line {self.line_no + 1}",
                 )
                 chunk.cut(start)
+                self.report.dropped["partial frame at the end of a truncated file"] += 1
                 break
             if len(chunk) >= self.batch_rows:
                 yield self._flush(chunk)

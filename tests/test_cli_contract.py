@@ -117,3 +117,26 @@ def test_scripts_see_clean_stderr(session: Path, tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     assert done.stderr == ""
     assert done.stdout.lstrip().startswith("{")
+
+
+def test_allow_truncated_from_the_command_line(tmp_path: Path) -> None:
+    """A cut NTU dump is refused in one line; with --allow-truncated its complete frames are
+    converted and every record is accounted for (rows plus dropped)."""
+    import json
+
+    from kinlog.simulate.samples import wave_motion, write_ntu
+
+    whole = tmp_path / "a.skeleton"
+    write_ntu(whole, wave_motion(60))
+    cut = tmp_path / "cut.skeleton"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    out = tmp_path / "o.arrow"
+    refused = runner.invoke(app, ["convert", str(cut), "-o", str(out)])
+    assert refused.exit_code == 1 and refused.stderr.count("\n") == 1
+    assert "truncated" in refused.stderr and "--allow-truncated" in refused.stderr
+    assert not out.exists()
+    done = runner.invoke(app, ["convert", str(cut), "-o", str(out), "--json", "--allow-truncated"])
+    assert done.exit_code == 0, done.output
+    report = json.loads(done.stdout)["sources"][0]["conversion"]
+    assert 0 < report["rows"] < 60 and report["truncated"] == 60 - report["rows"]
+    assert report["records"] == report["rows"] + sum(report["dropped"].values())

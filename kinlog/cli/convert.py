@@ -46,6 +46,24 @@ MappingOption = Annotated[
 FixedFrameOption = Annotated[
     str | None, typer.Option(help="ROS bag: the tf frame positions are expressed in.")
 ]
+AllowTruncatedFlag = Annotated[
+    bool,
+    typer.Option(
+        "--allow-truncated",
+        metavar="",
+        help="Convert the complete frames of a file shorter than its header says (the "
+        "truncation is recorded in the report) instead of refusing it.",
+    ),
+]
+MaxExtentOption = Annotated[
+    float,
+    typer.Option(
+        "--max-extent",
+        help="Positions farther than this from the sensor on any axis are set not tracked "
+        "and counted, m.",
+        min=0.0,
+    ),
+]
 OrientationsOption = Annotated[
     Path | None,
     typer.Option("--orientations", help="Azure CSV: orientation file to merge by timestamp."),
@@ -89,6 +107,8 @@ def convert_command(
         typer.Option(help="Keep rows before here (same units as --start)."),
     ] = None,
     body: Annotated[int | None, typer.Option(help="Keep only this body id.")] = None,
+    allow_truncated: AllowTruncatedFlag = False,
+    max_extent: MaxExtentOption = 50.0,
     json_out: JsonFlag = False,
 ) -> None:
     """Convert a capture file into kinlog's Arrow schema (written atomically)."""
@@ -103,7 +123,8 @@ def convert_command(
         body,
     )
     options = {"orientations": orientations, "units": units, "topic": topic,
-               "mapping": mapping, "fixed_frame": fixed_frame}  # fmt: skip
+               "mapping": mapping, "fixed_frame": fixed_frame,
+               "allow_truncated": allow_truncated, "max_extent_m": max_extent}  # fmt: skip
     with open_reader(input, format, source, **options) as reader:
         summary = StreamSummary(source or input.stem, reader.meta)
         if selection.active:
@@ -121,6 +142,7 @@ def inspect_command(
     paths: Annotated[list[Path], typer.Argument(help="Capture or kinlog Arrow files.")],
     format: FormatOption = None,
     orientations: OrientationsOption = None,
+    allow_truncated: AllowTruncatedFlag = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Summarise streams or sessions: skeleton, frames, bodies, rate, gaps, tracking per joint.
@@ -140,7 +162,9 @@ def inspect_command(
         return
     results = []
     for path in paths:
-        with open_reader(path, format, orientations=orientations) as reader:
+        with open_reader(
+            path, format, orientations=orientations, allow_truncated=allow_truncated
+        ) as reader:
             summary = StreamSummary(path.stem, reader.meta)
             for _ in tracked_batches(reader, summary):
                 pass

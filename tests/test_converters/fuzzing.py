@@ -209,7 +209,7 @@ def _real(shared: Path) -> list[Seed]:
 
 
 def _generated(folder: Path) -> list[Seed]:
-    from kinlog.samples import wave_motion, write_azure_json, write_ros_bag
+    from kinlog.simulate.samples import wave_motion, write_azure_json, write_ros_bag
 
     motion = wave_motion(40, n_bodies=2)
     seeds = []

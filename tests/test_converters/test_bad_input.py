@@ -419,7 +419,7 @@ def test_damaged_binary_files_raise_only_conversion_errors(tmp_path: Path, kind:
     """ROS 1 (AssertionError, KeyError), ROS 2 (apsw.CorruptError, MemoryError,
     UnicodeDecodeError) and kinlog MCAP (ZstdError) used to escape as tracebacks."""
     from converters.kinlog_mcap import KinlogMcapWriter
-    from kinlog.samples import wave_motion, write_ros_bag
+    from kinlog.simulate.samples import wave_motion, write_ros_bag
 
     motion = wave_motion(8, n_bodies=2)
     if kind == "ros1_lz4":
