@@ -24,10 +24,30 @@ Example::
     role = "mocap"
     ...
     joint_map = { SpineBase = "Hips", KneeLeft = { LKNE = 0.5, LKNEM = 0.5 } }
+
+**Strict.** Unknown keys are refused with the key's name and the nearest known one (a
+misspelt ``clock_ofset_ns`` would otherwise be a silent zero offset). Source names are
+safe identifiers (letters, digits, ``_``, ``-``, ``.``; not starting with a dot), since
+they become file names of exports; a source ``file`` is a path inside the session folder,
+or an absolute path written as such (``inspect`` reports it as outside the session); a
+relative path that climbs out (``../x.arrow``) is refused. Clock offsets are bounded
+(``|offset| <= MAX_OFFSET_NS``) so no timestamp arithmetic can wrap.
+
+**Versions.** ``manifest_version = 2`` adds, per source, ``transform_source`` (where
+``to_global`` came from: ``identity`` a placeholder, ``given`` known extrinsics from
+``session create --calibration`` or a simulation's truth, ``calibration`` estimated by
+``kinlog calibrate``, ``refused`` a calibration that failed its quality bar, identity kept)
+and the optional top-level ``max_gap_s`` (sync's gap bound) and ``[floor]`` (``up``,
+``origin``, ``height``, ``source``). A manifest without a version (version 1, before this
+change) still opens: ``transform_source`` is inferred (``calibration`` when a calibration
+record is present, ``given`` for a non-identity transform, else ``identity``) and the next
+save writes version 2.
 """
 
 from __future__ import annotations
 
+import difflib
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -48,6 +68,56 @@ JointMap = str | dict[str, str | dict[str, float]]
 ROLES: tuple[str, ...] = ("kinect", "mocap")
 # A to_global must be a rotation: R^T R = I and det R = +1 to this tolerance.
 RIGID_TOLERANCE = 1e-6
+MANIFEST_VERSION = 2
+# Offsets beyond +-2^60 ns (36 years) are nonsense, and staying there leaves every
+# int64 timestamp sum far from wrapping.
+MAX_OFFSET_NS = 1 << 60
+SAFE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+TRANSFORM_SOURCES = ("identity", "given", "calibration", "refused")
+TOP_KEYS = ("name", "reference", "kinlog_version", "manifest_version", "sources", "floor",
+            "max_gap_s")  # fmt: skip
+SOURCE_KEYS = ("name", "role", "file", "skeleton", "clock_offset_ns", "to_global",
+               "transform_source", "joint_map", "calibration")  # fmt: skip
+FLOOR_KEYS = ("up", "origin", "height", "source")
+
+
+def check_keys(doc: dict[str, Any], known: tuple[str, ...], where: str) -> None:
+    """Refuse a key not in ``known``, naming it and the nearest known one."""
+    for key in doc:
+        if key not in known:
+            near = difflib.get_close_matches(key, known, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f" (known: {', '.join(known)})"
+            raise KinlogError(f"{where}: unknown key {key!r}{hint}")
+
+
+def check_name(name: str, where: str) -> str:
+    """A source name that is safe as a file name: refuses ``../x``, ``/x``, ``a/b``..."""
+    if not SAFE_NAME.match(name) or name in (".", ".."):
+        raise KinlogError(
+            f"{where}: source name {name!r} is not a safe identifier (letters, digits, "
+            "'_', '-', '.', not starting with '.', at most 64 characters)"
+        )
+    return name
+
+
+def check_file(file: str, where: str) -> str:
+    """A source file: relative and inside the session folder, or written absolute."""
+    path = Path(file)
+    if not file or (not path.is_absolute() and ".." in path.parts):
+        raise KinlogError(
+            f"{where}: file {file!r} leaves the session folder; give a path inside it or "
+            "an absolute path"
+        )
+    return file
+
+
+def check_offset(offset: int, where: str) -> int:
+    """A clock offset within +-MAX_OFFSET_NS (so timestamp sums cannot wrap)."""
+    if abs(offset) > MAX_OFFSET_NS:
+        raise KinlogError(
+            f"{where}: clock_offset_ns {offset} is out of range (|offset| <= 2^60 ns)"
+        )
+    return offset
 
 
 @dataclass(frozen=True)
@@ -64,6 +134,23 @@ class SourceSpec:
     """Mocap only: how fused joints come from its points (see ``kinlog.session.markers``)."""
     calibration: dict[str, Any] = field(default_factory=dict)
     """How ``to_global`` was estimated, when ``kinlog calibrate`` did it (residuals...)."""
+    transform_source: str | None = None
+    """Where ``to_global`` came from (``TRANSFORM_SOURCES``); None: inferred as version 1
+    manifests are (see the module docstring)."""
+
+    @property
+    def origin(self) -> str:
+        """``transform_source``, inferred when not set."""
+        if self.transform_source is not None:
+            return self.transform_source
+        if self.calibration:
+            return "calibration"
+        return "identity" if np.allclose(self.to_global, np.eye(4)) else "given"
+
+    @property
+    def external(self) -> bool:
+        """Whether the source file lies outside the session folder (an absolute path)."""
+        return Path(self.file).is_absolute()
 
     def to_toml(self) -> dict[str, Any]:
         """The TOML table of this source."""
@@ -71,6 +158,7 @@ class SourceSpec:
             "name": self.name, "role": self.role, "file": self.file, "skeleton": self.skeleton,
             "clock_offset_ns": self.clock_offset_ns,
             "to_global": [[float(v) for v in row] for row in self.to_global],
+            "transform_source": self.origin,
         }  # fmt: skip
         if self.joint_map:
             doc["joint_map"] = self.joint_map
@@ -87,6 +175,12 @@ class Manifest:
     reference: str
     sources: tuple[SourceSpec, ...]
     kinlog_version: str = ""
+    floor: dict[str, Any] = field(default_factory=dict)
+    """The floor plane, when estimated (``up``, ``origin``, ``height``, ``source``)."""
+    max_gap_s: float | None = None
+    """Sync's gap bound for this session (None: ``kinlog.session.sync.MAX_GAP_S``)."""
+    version: int = MANIFEST_VERSION
+    """The version the manifest was read as (1: written before versions; saved as 2)."""
 
     @property
     def kinects(self) -> tuple[SourceSpec, ...]:
@@ -116,8 +210,13 @@ class Manifest:
             "name": self.name,
             "reference": self.reference,
             "kinlog_version": self.kinlog_version or kinlog_version(),
-            "sources": [s.to_toml() for s in self.sources],
+            "manifest_version": MANIFEST_VERSION,
         }
+        if self.max_gap_s is not None:
+            doc["max_gap_s"] = float(self.max_gap_s)
+        if self.floor:
+            doc["floor"] = self.floor
+        doc["sources"] = [s.to_toml() for s in self.sources]
         with atomic_path(directory / MANIFEST_NAME) as tmp:
             tmp.write_text(tomli_w.dumps(doc))
 
@@ -148,30 +247,54 @@ def _field(doc: dict[str, Any], key: str, kind: type, where: str) -> Any:
 def parse_manifest(doc: dict[str, Any], path: Path) -> Manifest:
     """A validated manifest from its TOML document."""
     where = str(path)
+    version = doc.get("manifest_version", 1)
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= 2:
+        raise KinlogError(f"{where}: manifest_version {version!r} is not one this kinlog "
+                          f"reads (1 to {MANIFEST_VERSION})")  # fmt: skip
+    check_keys(doc, TOP_KEYS, where)
     sources = []
     for i, raw in enumerate(_field(doc, "sources", list, where)):
         at = f"{where}: sources[{i}]"
         if not isinstance(raw, dict):
             raise KinlogError(f"{at}: must be a table")
+        check_keys(raw, SOURCE_KEYS, at)
+        origin = raw.get("transform_source")
+        if origin is not None and origin not in TRANSFORM_SOURCES:
+            raise KinlogError(f"{at}: transform_source must be one of {TRANSFORM_SOURCES}, "
+                              f"not {origin!r}")  # fmt: skip
         role = _field(raw, "role", str, at)
         if role not in ROLES:
             raise KinlogError(f"{at}: field 'role' must be one of {ROLES}, not {role!r}")
         joint_map = raw.get("joint_map", {})
         MarkerMapping.parse(joint_map, f"{at}: field 'joint_map'")  # validates
         sources.append(SourceSpec(
-            name=_field(raw, "name", str, at), role=role, file=_field(raw, "file", str, at),
+            name=check_name(_field(raw, "name", str, at), at), role=role,
+            file=check_file(_field(raw, "file", str, at), at),
             skeleton=_field(raw, "skeleton", str, at),
             to_global=rigid_transform(raw.get("to_global", np.eye(4).tolist()), f"{at}: to_global"),
-            clock_offset_ns=_field(raw, "clock_offset_ns", int, at)
+            clock_offset_ns=check_offset(_field(raw, "clock_offset_ns", int, at), at)
             if "clock_offset_ns" in raw else 0,
             joint_map=joint_map,
             calibration=dict(raw.get("calibration", {})),
+            transform_source=origin,
         ))  # fmt: skip
+    floor = doc.get("floor", {})
+    if not isinstance(floor, dict):
+        raise KinlogError(f"{where}: [floor] must be a table")
+    check_keys(floor, FLOOR_KEYS, f"{where}: [floor]")
+    max_gap = doc.get("max_gap_s")
+    if max_gap is not None and (not isinstance(max_gap, int | float) or isinstance(max_gap, bool)
+                                or not 0 < max_gap < 1e6):  # fmt: skip
+        raise KinlogError(f"{where}: max_gap_s must be a positive number of seconds, "
+                          f"not {max_gap!r}")  # fmt: skip
     manifest = Manifest(
         name=_field(doc, "name", str, where),
         reference=_field(doc, "reference", str, where),
         sources=tuple(sources),
         kinlog_version=str(doc.get("kinlog_version", "")),
+        floor=dict(floor),
+        max_gap_s=None if max_gap is None else float(max_gap),
+        version=version,
     )
     _check_sources(manifest, where)
     return manifest

@@ -7,6 +7,13 @@ grid time (within half an interval by construction), and a group's timestamp is 
 Everything here works on timestamps and row indices only (8 bytes per frame and sensor), so a
 plan for an hour of five Kinects is a few MB; positions are read later, a chunk at a time.
 Every input row ends up matched to a grid frame or counted under an unmatched reason.
+
+Dirty clocks cannot explode: timestamps plus offsets are range-checked before any sum
+(``session_times``), rates must be finite and plausible, and a gap longer than
+``max_gap_s`` (default ``MAX_GAP_S``) between consecutive frames of every sensor splits the
+grid into **segments** instead of filling the gap with empty frames: a timestamp jump of
+1e17 ns gives two segments of real frames, not 3e9 empty ones. Grid frame indices keep
+counting across segments; each segment is phased on the reference's first frame in it.
 """
 
 from __future__ import annotations
@@ -17,10 +24,39 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
+from kinlog.errors import KinlogError
+
 # Reasons an input row is not used, as the report spells them.
 DUPLICATE = "duplicate (same timestamp and body as an earlier row)"
 OTHER_BODY = "other body (not the fused subject)"
 COLLISION = "another frame of this sensor was nearer the same grid time"
+
+MAX_GAP_S = 5.0  # a longer silence of every sensor splits the grid into segments
+MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 10_000.0  # plausible sensor rates
+SAFE_NS = 1 << 62  # session times stay within +-2^62 ns, far from int64's wrap
+
+
+def session_times(name: str, timestamps: np.ndarray, clock_offset_ns: int) -> np.ndarray:
+    """A source's timestamps on the session clock (``+ clock_offset_ns``), refused with one
+    line when the sum would leave +-2^62 ns (a corrupt timestamp or offset), before it can
+    wrap."""
+    ts = np.asarray(timestamps, dtype=np.int64)
+    if len(ts):
+        low, high = int(ts.min()) + int(clock_offset_ns), int(ts.max()) + int(clock_offset_ns)
+        if low < -SAFE_NS or high > SAFE_NS:
+            raise KinlogError(
+                f"source {name!r}: timestamps plus clock offset {clock_offset_ns} ns span "
+                f"{low} .. {high} ns, beyond +-2^62 ns; fix the offset or the timestamps"
+            )
+    return ts + np.int64(clock_offset_ns)
+
+
+def check_rate(rate_hz: float, what: str) -> float:
+    """A rate that is finite and between MIN_RATE_HZ and MAX_RATE_HZ, else one line."""
+    if not (np.isfinite(rate_hz) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
+        raise KinlogError(f"{what}: rate {rate_hz!r} Hz is not plausible "
+                          f"({MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz)")  # fmt: skip
+    return float(rate_hz)
 
 
 @dataclass
@@ -54,7 +90,7 @@ def source_frames(name: str, table: pa.Table, clock_offset_ns: int, body: int | 
 
     ``select`` marks the rows of the fused body (from association; ``body`` then names it);
     without it, the rows whose body id is ``body``, by default the source's main body."""
-    ts = table.column("timestamp_ns").to_numpy() + np.int64(clock_offset_ns)
+    ts = session_times(name, table.column("timestamp_ns").to_numpy(), clock_offset_ns)
     ids = table.column("body_id").to_numpy()
     chosen = (main_body(ids) if body is None else body) if select is None else body
     frames = SourceFrames(name, np.empty(0, np.int64), np.empty(0, np.int64), chosen, len(ts))
@@ -77,25 +113,62 @@ def source_frames(name: str, table: pa.Table, clock_offset_ns: int, body: int | 
 
 @dataclass
 class Grid:
-    """The fusion frame grid: ``t_k = anchor + round(k * period)`` for k in [0, frames)."""
+    """The fusion frame grid: ``t_k = anchor + round(k * period)`` for k in [0, frames)
+    within one segment; ``segments`` holds each segment's (first frame, anchor ns), the
+    first being (0, ``anchor_ns``). A single-segment grid is the plain formula."""
 
     anchor_ns: int
     period_ns: float
     frames: int
+    segments: tuple[tuple[int, int], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.segments:
+            self.segments = ((0, self.anchor_ns),)
 
     @property
     def rate_hz(self) -> float:
         """Grid rate, the reference's nominal rate."""
         return 1e9 / self.period_ns
 
+    def segment_starts(self) -> list[int]:
+        """First grid frame of every segment (0 first)."""
+        return [k for k, _ in self.segments]
+
+    def segment_bounds(self) -> list[tuple[int, int]]:
+        """[start, stop) grid frames of every segment."""
+        starts = self.segment_starts()
+        return list(zip(starts, [*starts[1:], self.frames], strict=True))
+
     def times(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Grid times (ns) of frames [start, stop)."""
         k = np.arange(start, self.frames if stop is None else stop)
-        return self.anchor_ns + np.round(k * self.period_ns).astype(np.int64)
+        starts = np.array(self.segment_starts(), dtype=np.int64)
+        anchors = np.array([a for _, a in self.segments], dtype=np.int64)
+        seg = np.clip(np.searchsorted(starts, k, side="right") - 1, 0, len(starts) - 1)
+        return anchors[seg] + np.round((k - starts[seg]) * self.period_ns).astype(np.int64)
+
+    def to_dict(self) -> list[dict[str, int]]:
+        """The segments as ``sync --json`` lists them."""
+        return [{"start_frame": k, "frames": stop - k, "start_ns": a}
+                for (k, a), (_, stop) in zip(self.segments, self.segment_bounds(),
+                                             strict=True)]  # fmt: skip
 
 
-def make_grid(sources: list[SourceFrames], reference: int, rate_hz: float | None) -> Grid:
-    """A grid at the reference's rate, phased on its first frame, spanning every sensor.
+def _segment_spans(times: list[np.ndarray], max_gap_ns: float) -> list[tuple[int, int]]:
+    """[first, last] session times of the stretches where some sensor has a frame at least
+    every ``max_gap_ns``: the union of every sensor's times, cut at longer silences."""
+    every = np.sort(np.concatenate(times))
+    cut = np.flatnonzero(np.diff(every) > max_gap_ns)
+    firsts = np.r_[every[0], every[cut + 1]]
+    lasts = np.r_[every[cut], every[-1]]
+    return list(zip(firsts.tolist(), lasts.tolist(), strict=True))
+
+
+def make_grid(sources: list[SourceFrames], reference: int, rate_hz: float | None,
+              max_gap_s: float = MAX_GAP_S) -> Grid:  # fmt: skip
+    """A grid at the reference's rate, phased on its first frame, spanning every sensor;
+    cut into segments at gaps longer than ``max_gap_s`` (module docstring).
 
     ``rate_hz`` is the reference's nominal rate (from its file's metadata); without one, the
     median interval of its frames.
@@ -104,17 +177,26 @@ def make_grid(sources: list[SourceFrames], reference: int, rate_hz: float | None
     if rate_hz is None:
         if len(ref) < 2:
             raise ValueError("the reference has too few frames to measure its rate")
-        rate_hz = 1e9 / float(np.median(np.diff(ref)))
-    period = 1e9 / rate_hz
+        step = float(np.median(np.diff(ref)))
+        if not step > 0:
+            raise KinlogError("the reference's frames have no time between them: no rate")
+        rate_hz = 1e9 / step
+    period = 1e9 / check_rate(rate_hz, f"reference {sources[reference].name!r}")
+    if not max_gap_s > 0:
+        raise KinlogError(f"max gap must be positive, got {max_gap_s!r} s")
     nonempty = [s.times_ns for s in sources if len(s.times_ns)]
     if not nonempty:
         return Grid(0, period, 0)
-    phase = int(ref[0]) if len(ref) else int(nonempty[0][0])
-    first = min(int(t[0]) for t in nonempty)
-    last = max(int(t[-1]) for t in nonempty)
-    k_first = int(np.floor((first - phase) / period + 0.5))
-    k_last = int(np.floor((last - phase) / period + 0.5))
-    return Grid(phase + round(k_first * period), period, k_last - k_first + 1)
+    segments: list[tuple[int, int]] = []
+    frames = 0
+    for first, last in _segment_spans(nonempty, max(max_gap_s * 1e9, 2 * period)):
+        inside = ref[(ref >= first) & (ref <= last)] if len(ref) else ref
+        phase = int(inside[0]) if len(inside) else first
+        k_first = int(np.floor((first - phase) / period + 0.5))
+        k_last = int(np.floor((last - phase) / period + 0.5))
+        segments.append((frames, phase + round(k_first * period)))
+        frames += k_last - k_first + 1
+    return Grid(segments[0][1], period, frames, tuple(segments))
 
 
 @dataclass
@@ -158,6 +240,7 @@ class SyncPlan:
                 "frames": self.grid.frames,
                 "rate_hz": round(self.grid.rate_hz, 6),
                 "start_ns": self.grid.anchor_ns,
+                "segments": self.grid.to_dict(),
             },
             "pairs": self.pairs(),
             "unmatched": {src.name: sum(src.unmatched.values()) for src in self.sources},
@@ -166,15 +249,27 @@ class SyncPlan:
         }
 
 
-def plan_sync(sources: list[SourceFrames], reference: int, rate_hz: float | None) -> SyncPlan:
+def grid_index(grid: Grid, times_ns: np.ndarray) -> np.ndarray:
+    """Each session time's nearest grid frame within its segment (the segment whose anchor
+    is the last at or before it, half a period of slack)."""
+    starts = np.array(grid.segment_starts(), dtype=np.int64)
+    anchors = np.array([a for _, a in grid.segments], dtype=np.int64)
+    seg = np.searchsorted(anchors - grid.period_ns / 2, times_ns, side="right") - 1
+    seg = np.clip(seg, 0, len(starts) - 1)
+    k = starts[seg] + np.floor((times_ns - anchors[seg]) / grid.period_ns + 0.5).astype(np.int64)
+    return np.clip(k, 0, max(grid.frames - 1, 0))
+
+
+def plan_sync(sources: list[SourceFrames], reference: int, rate_hz: float | None,
+              max_gap_s: float = MAX_GAP_S) -> SyncPlan:  # fmt: skip
     """Match every sensor's frames to the grid: nearest grid time; one frame per grid time."""
-    grid = make_grid(sources, reference, rate_hz)
+    grid = make_grid(sources, reference, rate_hz, max_gap_s)
     rows = np.full((len(sources), grid.frames), -1, dtype=np.int64)
     times = np.zeros((len(sources), grid.frames), dtype=np.int64)
     for s, src in enumerate(sources):
         if not len(src.times_ns):
             continue
-        k = np.floor((src.times_ns - grid.anchor_ns) / grid.period_ns + 0.5).astype(np.int64)
+        k = grid_index(grid, src.times_ns)
         distance = np.abs(src.times_ns - grid.times()[k])
         # Per grid frame keep the nearest of the frames that fall on it (the earlier on ties).
         order = np.lexsort((np.arange(len(k)), distance, k))
