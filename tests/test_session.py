@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -150,8 +151,21 @@ def test_generated_rig_offsets_drops_duplicates_order_and_a_dead_reference(tmp_p
     # With offsets applied the sensors pair frame for frame, well within a frame.
     for pair in report["pairs"].values():
         assert abs(pair["median_ms"]) < 1.0 and pair["matched"] > n // 3
+    # Uncalibrated, k1 and k2 are left out of fusion (and the session says so) ...
+    session = open_session(session_dir)
+    assert session.calibration_state() == {"k0": "reference", "k1": "uncalibrated",
+                                           "k2": "uncalibrated"}  # fmt: skip
+    assert not session.calibrated and "k1, k2 are not calibrated" in session.readiness_warning()
+    late = list(session.frames(session.plan()))[int(0.8 * session.plan().grid.frames)]
+    assert not late.valid.any()
+    # ... here they truly share the reference's frame: declared so, they fuse.
+    manifest = session.manifest
+    for name in ("k1", "k2"):
+        manifest = manifest.with_source(replace(manifest.source(name), transform_source="given"))
+    manifest.save(session_dir)
     # The grid runs on after the reference stops: groups there hold the other two sensors.
     session = open_session(session_dir)
+    assert session.calibrated and session.readiness_warning() is None
     plan = session.plan()
     assert plan.grid.frames >= n - 2
     groups = list(session.frames(plan))

@@ -12,11 +12,14 @@ mapped columns, so memory stays bounded by the chunk, not the session.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 import tomllib
+from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -46,16 +49,35 @@ from kinlog.session.association import (
     Association,
     SensorRows,
     associate,
-    associate_each,
     torso_centres,
 )
 from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
-from kinlog.session.manifest import Manifest, SourceSpec, load_manifest, rigid_transform
-from kinlog.session.sync import SourceFrames, SyncPlan, plan_sync, source_frames
+from kinlog.session.manifest import (
+    MANIFEST_NAME,
+    Manifest,
+    SourceSpec,
+    check_name,
+    load_manifest,
+    rigid_transform,
+)
+from kinlog.session.sync import (
+    MAX_GAP_S,
+    SourceFrames,
+    SyncPlan,
+    check_rate,
+    plan_sync,
+    session_times,
+    source_frames,
+)
 
 # Grid frames gathered per chunk: large enough to amortise the per-chunk take, small enough
 # that a chunk of five sensors' positions stays near 1 MB.
 CHUNK_FRAMES = 1024
+# Association labels are cached here, keyed by the manifest and the sources' size and mtime.
+CACHE_DIR = ".kinlog"
+ASSOCIATION_CACHE = "association.npz"
+ASSOCIATION_VERSION = 2  # bump when the association rules change: old caches are ignored
+CALIBRATED_ORIGINS = ("given", "calibration")
 
 
 def fusion_model(models: list[SkeletonModel]) -> SkeletonModel:
@@ -105,6 +127,9 @@ class Session:
         self._tables: dict[str, tuple[StreamMeta, pa.Table]] = {}
         self._association: Association | None = None
         self._readers: list[ArrowReader] = []
+        self._warned = False
+        self.association_cached = False
+        """Whether the last association came from the session's cache (no recomputation)."""
 
     @property
     def manifest(self) -> Manifest:
@@ -161,38 +186,139 @@ class Session:
         for reader in self._readers:
             reader.release_pages()
 
+    def calibration_state(self) -> dict[str, str]:
+        """Per Kinect: ``reference`` (the global frame itself), ``calibrated`` (its
+        ``to_global`` was given or estimated) or ``uncalibrated`` (an identity placeholder,
+        or a calibration refused for quality): the latter are left out of fusion."""
+        reference = self.manifest.reference
+        return {
+            s.name: "reference" if s.name == reference
+            else "calibrated" if s.origin in CALIBRATED_ORIGINS else "uncalibrated"
+            for s in self.manifest.kinects
+        }  # fmt: skip
+
+    @property
+    def uncalibrated(self) -> list[str]:
+        """The Kinects not in the global frame (see `calibration_state`)."""
+        return [n for n, state in self.calibration_state().items() if state == "uncalibrated"]
+
     @property
     def calibrated(self) -> bool:
-        """Whether the Kinects share one frame: a single Kinect, or any transform set."""
-        kinects = self.manifest.kinects
-        return len(kinects) == 1 or any(not np.allclose(s.to_global, np.eye(4)) for s in kinects)
+        """Whether every Kinect is in the global frame: the reference (a single Kinect) and
+        every other one with a given or estimated transform. Per sensor: `calibration_state`."""
+        return not self.uncalibrated
+
+    def readiness_warning(self) -> str | None:
+        """One line saying why fusion of this session is not what it seems, or None: the
+        uncalibrated Kinects of a multi-sensor session are left out of fusion."""
+        missing = self.uncalibrated
+        if not missing:
+            return None
+        return (
+            f"warning: session {self.manifest.name!r}: {', '.join(missing)} "
+            f"{'is' if len(missing) == 1 else 'are'} not calibrated and left out of fusion "
+            f"({len(self.manifest.kinects) - len(missing)} of {len(self.manifest.kinects)} "
+            "Kinects fused); run 'kinlog calibrate'"
+        )
+
+    def warn_if_not_ready(self) -> None:
+        """Print `readiness_warning` on stderr, once per opened session."""
+        message = self.readiness_warning()
+        if message and not self._warned:
+            print(message, file=sys.stderr)
+            self._warned = True
+
+    @property
+    def max_gap_s(self) -> float:
+        """Sync's gap bound: the manifest's ``max_gap_s``, else `MAX_GAP_S`."""
+        return self.manifest.max_gap_s or MAX_GAP_S
+
+    def _association_key(self) -> str:
+        """What the association depends on: the manifest and every Kinect file's size and
+        mtime (a replaced or edited file, a new offset or calibration: a new key)."""
+        parts = [f"v{ASSOCIATION_VERSION}", (self.directory / MANIFEST_NAME).read_text("utf-8")]
+        for spec in self.manifest.kinects:
+            self.source(spec.name)  # validates: a missing file is a one-line error
+            stat = (self.directory / spec.file).stat()
+            parts.append(f"{spec.name}:{spec.file}:{stat.st_size}:{stat.st_mtime_ns}")
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+    def _cached_association(self, key: str) -> Association | None:
+        path = self.directory / CACHE_DIR / ASSOCIATION_CACHE
+        try:
+            with np.load(path) as data:
+                if str(data["key"]) != key:
+                    return None
+                bounds = np.cumsum(data["lengths"])[:-1]
+                labels = list(np.split(data["labels"], bounds))
+                counts = Counter(dict(zip(data["bodies"].tolist(), data["counts"].tolist(),
+                                          strict=True)))  # fmt: skip
+        except (OSError, KeyError, ValueError):
+            return None
+        if [len(x) for x in labels] != [self.source(s.name)[1].num_rows
+                                        for s in self.manifest.kinects]:  # fmt: skip
+            return None
+        return Association(labels, counts)
+
+    def _store_association(self, key: str, association: Association) -> None:
+        """Save the labels for the next command; a read-only session just recomputes."""
+        folder = self.directory / CACHE_DIR
+        try:
+            folder.mkdir(exist_ok=True)
+            tmp = folder / f".{ASSOCIATION_CACHE}.{os.getpid()}.npz"
+            bodies = sorted(association.observations)
+            np.savez(
+                tmp,
+                key=np.array(key),
+                lengths=np.array([len(x) for x in association.labels], dtype=np.int64),
+                labels=np.concatenate(association.labels or [np.zeros(0, np.int64)]),
+                bodies=np.array(bodies, dtype=np.int64),
+                counts=np.array([association.observations[b] for b in bodies], dtype=np.int64),
+            )
+            tmp.replace(folder / ASSOCIATION_CACHE)
+        except OSError:
+            pass
 
     def association(self) -> Association:
-        """Fused body ids of every row (see ``kinlog.session.association``), computed once."""
-        if self._association is None:
-            reference = self.source(self.manifest.reference)
-            ref_ts = reference[1].column("timestamp_ns").to_numpy()
-            rate = reference[0].rate_hz or 1e9 / float(np.median(np.diff(ref_ts)))
-            start = (
-                int(ref_ts.min()) + self.manifest.source(self.manifest.reference).clock_offset_ns
-            )
-            rows = []
-            for spec in self.manifest.kinects:
-                _, table = self.source(spec.name)
-                ts = table.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
-                torso = torso_centres(table, self.skeleton_of(spec.name).torso, spec.to_global)
-                self.release_pages()
-                rows.append(
-                    SensorRows(
-                        spec.name,
-                        np.floor((ts - start) * rate / 1e9 + 0.5).astype(np.int64),
-                        table.column("body_id").to_numpy(),
-                        torso,
-                    )
+        """Fused body ids of every row (see ``kinlog.session.association``): computed once
+        per manifest and source files, and cached in ``DIR/.kinlog/association.npz`` so
+        sync, fuse, record and evaluate share one computation."""
+        if self._association is not None:
+            return self._association
+        key = self._association_key()
+        cached = self._cached_association(key)
+        self.association_cached = cached is not None
+        if cached is not None:
+            self._association = cached
+            return cached
+        reference = self.source(self.manifest.reference)
+        ref_spec = self.manifest.source(self.manifest.reference)
+        ref_ts = session_times(ref_spec.name, reference[1].column("timestamp_ns").to_numpy(),
+                               ref_spec.clock_offset_ns)  # fmt: skip
+        if len(ref_ts) < 2 and not reference[0].rate_hz:
+            raise KinlogError(f"reference {ref_spec.name!r} has too few frames for a rate")
+        rate = check_rate(reference[0].rate_hz or 1e9 / float(np.median(np.diff(np.sort(ref_ts)))),
+                          f"reference {ref_spec.name!r}")  # fmt: skip
+        start = int(ref_ts.min()) if len(ref_ts) else 0
+        state = self.calibration_state()
+        rows = []
+        for s, spec in enumerate(self.manifest.kinects):
+            _, table = self.source(spec.name)
+            ts = session_times(spec.name, table.column("timestamp_ns").to_numpy(),
+                               spec.clock_offset_ns)  # fmt: skip
+            torso = torso_centres(table, self.skeleton_of(spec.name).torso, spec.to_global)
+            self.release_pages()
+            rows.append(
+                SensorRows(
+                    spec.name,
+                    np.floor((ts - start) * (rate / 1e9) + 0.5).astype(np.int64),
+                    table.column("body_id").to_numpy(),
+                    torso,
+                    0 if state[spec.name] != "uncalibrated" else s + 1,
                 )
-            self._association = (
-                associate(rows, 1 / rate) if self.calibrated else associate_each(rows)
             )
+        self._association = associate(rows, 1 / rate)
+        self._store_association(key, self._association)
         return self._association
 
     def skeleton_of(self, name: str) -> SkeletonModel:
@@ -223,7 +349,7 @@ class Session:
                 )
             )
         rate = self.source(self.manifest.reference)[0].rate_hz
-        plan = plan_sync(frames, self.reference_index, rate)
+        plan = plan_sync(frames, self.reference_index, rate, self.max_gap_s)
         plan.bodies = association.to_dict()
         return plan
 
@@ -255,17 +381,27 @@ class Session:
         self.manifest = manifest
 
     def frames(
-        self, plan: SyncPlan | None = None, chunk: int = CHUNK_FRAMES
+        self,
+        plan: SyncPlan | None = None,
+        chunk: int = CHUNK_FRAMES,
+        first: int = 0,
+        stop_at: int | None = None,
     ) -> Iterator[FrameGroup]:
-        """Frame groups on the grid, in order, in the global frame; chunked reads."""
+        """Frame groups on the grid frames [first, stop_at), in order, in the global frame;
+        chunked reads. Uncalibrated Kinects (`calibration_state`) are never valid: their
+        frame is not the global one."""
         plan = plan or self.plan()
         sensors = self.sensors()
-        for start in range(0, plan.grid.frames, chunk):
-            stop = min(start + chunk, plan.grid.frames)
+        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
+        end = plan.grid.frames if stop_at is None else min(stop_at, plan.grid.frames)
+        for start in range(first, end, chunk):
+            stop = min(start + chunk, end)
             gathered = [v.gather(plan.rows[s, start:stop]) for s, v in enumerate(sensors)]
             positions = np.stack([g[0] for g in gathered], axis=1)  # (n, S, J, 3)
             tracking = np.stack([g[1] for g in gathered], axis=1)
-            valid = (plan.rows[:, start:stop] >= 0).T[:, :, None] & (tracking > 0)
+            valid = ((plan.rows[:, start:stop] >= 0) & usable[:, None]).T[:, :, None] & (
+                tracking > 0
+            )
             self.release_pages()
             for i, t_ns in enumerate(plan.grid.times(start, stop).tolist()):
                 yield FrameGroup(t_ns, positions[i], tracking[i], valid[i])
@@ -294,7 +430,11 @@ class Session:
         """Fusion method ``name`` (a METHOD.md name) built for this session: its sensors,
         fused skeleton, reference and geometry. One place, so fuse, record and evaluate
         run the same thing."""
-        geometry = self.geometry() if self.calibrated else None
+        geometry = (
+            self.geometry()
+            if len(self.manifest.kinects) - len(self.uncalibrated) > 1
+            else None
+        )
         return make_method(
             name,
             config or FusionConfig(),
@@ -323,24 +463,34 @@ class Session:
         track costs O(frames x joints); every other method's memory is one block)."""
         configs = _method_configs(methods, config)
         plan = plan or self.plan()
+        self.warn_if_not_ready()
+        for first, stop in plan.grid.segment_bounds():
+            yield from self._run_segment(configs, plan, chunk, first, stop)
+
+    def _run_segment(
+        self, configs: dict[str, FusionConfig], plan: SyncPlan, chunk: int, first: int,
+        stop: int,
+    ) -> Iterator[SessionBlock]:  # fmt: skip
+        """`run` over one grid segment [first, stop): methods built afresh (a filter does
+        not bridge a gap in the clocks), the smoother's pass over this segment alone."""
         steps = {m: self.method(m, c) for m, c in configs.items()}
         tracks: dict[str, SmoothedTrack] = {}
         for name, step in steps.items():
             if isinstance(step, SmoothingMethod):
-                for group in self.frames(plan, chunk):
+                for group in self.frames(plan, chunk, first, stop):
                     step.step(group)
-                if plan.grid.frames:
+                if stop > first:
                     tracks[name] = step.finish()
                 steps[name] = self.method(name, configs[name])
         groups: list[FrameGroup] = []
-        start = 0
-        for frame, group in enumerate(self.frames(plan, chunk)):
+        start = first
+        for frame, group in enumerate(self.frames(plan, chunk, first, stop), start=first):
             groups.append(group)
             if len(groups) == chunk:
-                yield _fused_block(start, groups, steps, tracks)
+                yield _fused_block(start, groups, steps, tracks, first)
                 start, groups = frame + 1, []
         if groups:
-            yield _fused_block(start, groups, steps, tracks)
+            yield _fused_block(start, groups, steps, tracks, first)
 
     def fuse(
         self,
@@ -408,19 +558,25 @@ def _fused_block(
     groups: list[FrameGroup],
     steps: Mapping[str, FusionMethod],
     tracks: Mapping[str, SmoothedTrack],
+    segment_start: int = 0,
 ) -> SessionBlock:
+    """One block of `Session.run`: every method stepped over ``groups``; a smoothing
+    method's estimate taken from its track of the segment starting at ``segment_start``."""
     results: dict[str, list[StepResult]] = {}
+    offset = start - segment_start
     for name, step in steps.items():
         out = [step.step(group) for group in groups]
         if name in tracks:
-            out = [tracks[name].replace_estimate(start + k, r) for k, r in enumerate(out)]
+            out = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(out)]
         results[name] = out
     return SessionBlock(start, groups, results)
 
 
 def session_summary(session: Session) -> dict[str, object]:
-    """The manifest as ``inspect`` reports it."""
+    """The manifest as ``inspect`` reports it, with each Kinect's calibration state and
+    which source files lie outside the session folder."""
     m = session.manifest
+    state = session.calibration_state()
     return {
         "name": m.name,
         "reference": m.reference,
@@ -432,10 +588,17 @@ def session_summary(session: Session) -> dict[str, object]:
                 "skeleton": s.skeleton,
                 "clock_offset_ns": s.clock_offset_ns,
                 "to_global": s.to_global.tolist(),
+                "transform_source": s.origin,
+                "calibration_state": state.get(s.name, "mocap"),
+                "outside_session": s.external,
                 "joint_map": s.joint_map,
             }
             for s in m.sources
         },
+        "calibration": state,
+        "calibrated": session.calibrated,
+        "floor": m.floor or None,
+        "manifest_version": m.version,
     }
 
 
@@ -478,6 +641,8 @@ def create_session(
     names = [n for n, _, _ in inputs]
     if not kinects:
         raise KinlogError("a session needs at least one --kinect NAME=FILE")
+    for n in names:
+        check_name(n, "session create")
     if len(set(names)) < len(names):
         raise KinlogError(f"source names must be unique, got {', '.join(names)}")
     reference = reference or kinects[0][0]
@@ -486,7 +651,7 @@ def create_session(
     extrinsics = load_calibration(calibration, names) if calibration else {}
     with new_session_directory(target) as staging:
         specs = [
-            _convert_source(staging, n, p, role, extrinsics.get(n, np.eye(4)))
+            _convert_source(staging, n, p, role, extrinsics.get(n))
             for n, p, role in inputs
         ]
         Manifest(name or target.name, reference, tuple(specs)).save(staging)
@@ -516,9 +681,16 @@ def new_session_directory(target: Path) -> Iterator[Path]:
 
 
 def _convert_source(
-    folder: Path, name: str, path: Path, role: str, to_global: np.ndarray
+    folder: Path, name: str, path: Path, role: str, to_global: np.ndarray | None
 ) -> SourceSpec:
+    """Convert one input into ``folder/<name>.arrow``; its transform is ``given`` when the
+    calibration file had it, else an identity placeholder."""
+    target = (folder / f"{name}.arrow").resolve()
+    if target.parent != folder.resolve():
+        raise KinlogError(f"source {name!r} would be written outside the session folder")
     with open_reader(path, source=name) as reader:
-        write_arrow(folder / f"{name}.arrow", reader.schema, reader.batches(), reader.report)
+        write_arrow(target, reader.schema, reader.batches(), reader.report)
         skeleton = reader.meta.skeleton.name
-    return SourceSpec(name, role, f"{name}.arrow", skeleton, to_global)  # type: ignore[arg-type]
+    return SourceSpec(name, role, f"{name}.arrow", skeleton,  # type: ignore[arg-type]
+                      np.eye(4) if to_global is None else to_global,
+                      transform_source="identity" if to_global is None else "given")  # fmt: skip
