@@ -156,8 +156,8 @@ def test_generated_rig_offsets_drops_duplicates_order_and_a_dead_reference(tmp_p
     assert session.calibration_state() == {"k0": "reference", "k1": "uncalibrated",
                                            "k2": "uncalibrated"}  # fmt: skip
     assert not session.calibrated and "k1, k2 are not calibrated" in session.readiness_warning()
-    late = list(session.frames(session.plan()))[int(0.8 * session.plan().grid.frames)]
-    assert not late.valid.any()
+    late = list(session.fuse())[int(0.8 * session.plan().grid.frames)][1]
+    assert not np.isfinite(late.d2).any()  # the reference is dead there: nothing fused
     # ... here they truly share the reference's frame: declared so, they fuse.
     manifest = session.manifest
     for name in ("k1", "k2"):

@@ -386,13 +386,15 @@ class Session:
         chunk: int = CHUNK_FRAMES,
         first: int = 0,
         stop_at: int | None = None,
+        calibrated_only: bool = False,
     ) -> Iterator[FrameGroup]:
         """Frame groups on the grid frames [first, stop_at), in order, in the global frame;
-        chunked reads. Uncalibrated Kinects (`calibration_state`) are never valid: their
-        frame is not the global one."""
+        chunked reads. ``calibrated_only`` (what `run` fuses): uncalibrated Kinects
+        (`calibration_state`) are never valid, their frame not being the global one."""
         plan = plan or self.plan()
         sensors = self.sensors()
-        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
+        usable = np.array([not calibrated_only or st != "uncalibrated"
+                           for st in self.calibration_state().values()])  # fmt: skip
         end = plan.grid.frames if stop_at is None else min(stop_at, plan.grid.frames)
         for start in range(first, end, chunk):
             stop = min(start + chunk, end)
@@ -477,20 +479,21 @@ class Session:
         tracks: dict[str, SmoothedTrack] = {}
         for name, step in steps.items():
             if isinstance(step, SmoothingMethod):
-                for group in self.frames(plan, chunk, first, stop):
+                for group in self.frames(plan, chunk, first, stop, calibrated_only=True):
                     step.step(group)
                 if stop > first:
                     tracks[name] = step.finish()
                 steps[name] = self.method(name, configs[name])
         groups: list[FrameGroup] = []
         start = first
+        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
         for frame, group in enumerate(self.frames(plan, chunk, first, stop), start=first):
             groups.append(group)
             if len(groups) == chunk:
-                yield _fused_block(start, groups, steps, tracks, first)
+                yield _fused_block(start, groups, steps, tracks, first, usable)
                 start, groups = frame + 1, []
         if groups:
-            yield _fused_block(start, groups, steps, tracks, first)
+            yield _fused_block(start, groups, steps, tracks, first, usable)
 
     def fuse(
         self,
@@ -559,13 +562,18 @@ def _fused_block(
     steps: Mapping[str, FusionMethod],
     tracks: Mapping[str, SmoothedTrack],
     segment_start: int = 0,
+    usable: np.ndarray | None = None,
 ) -> SessionBlock:
-    """One block of `Session.run`: every method stepped over ``groups``; a smoothing
+    """One block of `Session.run`: every method stepped over ``groups`` (the ``usable``
+    sensors' observations only; the block keeps every sensor's, as observed); a smoothing
     method's estimate taken from its track of the segment starting at ``segment_start``."""
     results: dict[str, list[StepResult]] = {}
     offset = start - segment_start
+    fused = groups
+    if usable is not None and not usable.all():
+        fused = [replace(g, valid=g.valid & usable[:, None]) for g in groups]
     for name, step in steps.items():
-        out = [step.step(group) for group in groups]
+        out = [step.step(group) for group in fused]
         if name in tracks:
             out = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(out)]
         results[name] = out
