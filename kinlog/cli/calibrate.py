@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from kinlog.cli.support import JsonFlag, reports_errors, stdout
-from kinlog.session.calibration import calibrate_session
+from kinlog.session.calibration import calibrate_sensors
 from kinlog.session.directory import open_session
 
 
@@ -19,23 +20,49 @@ def calibrate_command(
     reference: Annotated[
         str | None, typer.Option(help="Reference Kinect (default: the manifest's).")
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force",
+            help="Replace extrinsics the manifest already has from a calibration or given "
+            "ones (default: keep them and report how far the new fit is).",
+        ),
+    ] = False,
     json_out: JsonFlag = False,
 ) -> None:
-    """Estimate every Kinect's pose relative to the reference from the tracked skeletons."""
+    """Estimate every Kinect's pose relative to the reference from the tracked skeletons.
+
+    Exit 0 when at least one sensor was calibrated (or kept), 1 when none was; refused
+    sensors are listed with their reason and left out of fusion."""
     session = open_session(session_dir)
-    results = calibrate_session(session, reference)
+    outcomes = calibrate_sensors(session, reference, force=force)
     doc = {
         "reference": session.manifest.reference,
-        "sensors": {name: fit.to_dict() for name, fit in results.items()},
+        "sensors": {name: o.to_dict() for name, o in outcomes.items()},
+        "refused": {n: o.reason for n, o in outcomes.items() if o.status == "refused"},
     }
+    ok = not outcomes or any(o.status != "refused" for o in outcomes.values())
     if json_out:
         print(json.dumps(doc, indent=2))
-        return
-    for name, fit in results.items():
-        t = fit.to_reference[:3, 3]
-        stdout.print(
-            f"{name} -> {session.manifest.reference}: median residual "
-            f"{100 * fit.median_residual_m:.2f} cm over {fit.inliers} of {fit.frames} "
-            f"frames ({fit.mirrored} mirrored left out), rotation {fit.rotation_deg:.2f} "
-            f"deg, translation [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m"
-        )
+    else:
+        for name, o in outcomes.items():
+            fit = o.fit
+            if o.status == "refused":
+                print(f"{name}: refused: {o.reason}", file=sys.stderr)
+                continue
+            assert fit is not None
+            t = fit.to_reference[:3, 3]
+            kept = ""
+            if o.change is not None:
+                kept = (f"; {'kept the existing extrinsics, ' if o.status == 'kept' else ''}"
+                        f"new fit {o.change['rotation_deg']:.2f} deg and "
+                        f"{100 * o.change['translation_m']:.1f} cm from them")  # fmt: skip
+            via = f" via {fit.via}" if fit.via else ""
+            stdout.print(
+                f"{name} -> {session.manifest.reference}{via}: median residual "
+                f"{100 * fit.median_residual_m:.2f} cm over {fit.inliers} of {fit.frames} "
+                f"frames ({fit.mirrored} mirrored left out), rotation {fit.rotation_deg:.2f} "
+                f"deg, translation [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m{kept}"
+            )
+    if not ok:
+        raise typer.Exit(1)

@@ -14,7 +14,26 @@ joints seen in two camera frames. Per sensor:
    left/right joints disagree with the other sensor's (when both see the back, both mirror,
    and the correspondences are still the same physical points);
 4. least squares over every joint of the inlier frames, twice, dropping joints whose
-   residual exceeds ``3 x`` the median the second time.
+   residual exceeds ``3 x`` the median the second time;
+5. evidence: the fit is kept only with at least ``min_frames`` *inlier* frames (not merely
+   paired ones: one inlier frame of 13 once gave a fit 155 degrees off with a plausible
+   3.7 cm residual), a median residual under ``max_residual_m`` and a bootstrap over the
+   inlier frames (``bootstrap`` resamples) whose 95th-percentile rotation and translation
+   spread stay under ``max_rotation_spread_deg`` and ``max_translation_spread_m``. The
+   quality record (inlier frames, residual, bootstrap spreads, the frames' spatial spread)
+   goes into the manifest whether the fit passed or was refused.
+
+Sensors are calibrated one by one and one failing does not abort the others: it is marked
+``refused`` with its reason (identity kept, ``transform_source = "refused"``), left out of
+fusion, and listed. **Through overlapping sensors:** a sensor that shares too few frames
+with the reference is tried against every sensor already calibrated (most shared frames
+first), and its fit composed with that sensor's transform (a path in the graph of sensor
+pairs; no joint refinement over the graph yet).
+
+**Existing extrinsics are kept:** a sensor whose ``to_global`` came from a calibration or
+was given (``transform_source`` ``calibration`` / ``given``; identity placeholders do not
+count) keeps it unless ``force``; the new fit is still computed and its distance from the
+kept one reported.
 
 The result goes into the manifest's ``to_global`` with residuals per sensor and per joint.
 """
@@ -22,7 +41,7 @@ The result goes into the manifest's ``to_global`` with residuals per sensor and 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -32,7 +51,8 @@ from converters.skeletons import SkeletonModel
 from kinlog.errors import KinlogError
 
 if TYPE_CHECKING:
-    from kinlog.session.directory import Session
+    from kinlog.session.directory import SensorView, Session
+    from kinlog.session.sync import SyncPlan
 
 # The joints that calibrate: the torso (spine, neck, shoulders, hips, clavicles). Limbs and
 # faces move fast and are tracked less consistently between views: fitting them too biases
@@ -63,6 +83,9 @@ CALIBRATION_JOINTS: dict[str, tuple[str, ...]] = {
     ),
 }
 
+# Skeletons whose final fit uses every joint both sensors track (CalibrationConfig.all_joints).
+REFINE_ON_EVERY_JOINT = ("kinect_v2",)
+
 # Paired frames used per sensor, spread evenly over the session: a rigid fit needs far fewer,
 # and this bounds memory for hour-long captures.
 MAX_FRAMES = 5000
@@ -81,8 +104,28 @@ class CalibrationConfig:
     min_joints: int = 5
     """Least calibration joints both sensors track in a frame for it to count: fewer fit
     poorly (the torso set has 8 to 10)."""
-    min_frames: int = 10
-    """Least inlier frames for a usable calibration."""
+    min_frames: int = 30
+    """Least *inlier* frames (agreeing with the fit, not mirrored) for a usable fit: a
+    second of frames, so one lucky frame cannot carry a transform."""
+    max_residual_m: float = 0.06
+    """Largest median joint residual of an accepted fit (Kinect noise plus bias: 1-3 cm)."""
+    bootstrap: int = 30
+    """Resamples of the inlier frames that measure how well the data pin the fit."""
+    max_rotation_spread_deg: float = 1.0
+    """Largest 95th-percentile bootstrap rotation difference of an accepted fit."""
+    max_translation_spread_m: float = 0.04
+    """Largest 95th-percentile bootstrap translation difference of an accepted fit."""
+    all_joints: bool = True
+    """Final least squares over every joint both sensors track (limbs lengthen the lever
+    arm of the rotation), not only the torso joints RANSAC and the mirror test use; for the
+    skeletons in ``REFINE_ON_EVERY_JOINT``. On simulated Kinect v2 sessions this takes the
+    facing sensors from 3 degrees / 15 cm off to under 1.5 degrees / 6 cm; on the real dual
+    Azure set the torso alone fits at 1.05 cm against 2.2 cm for every joint (k4abt's limbs
+    disagree between views), so Azure keeps the torso."""
+    min_inlier_share: float = 0.25
+    """Least share of the paired, not mirrored frames that must agree with the fit: a
+    wrong clock offset pairs frames of different moments, and a fit explaining a tenth of
+    them is a coincidence."""
     seed: int = 0
 
 
@@ -96,6 +139,10 @@ class Calibration:
     frames: int  # frames paired with the reference
     mirrored: int  # paired frames left out as facing opposite ways
     per_joint_m: dict[str, float]
+    quality: dict[str, float] = field(default_factory=dict)
+    """Bootstrap spreads and the frames' spatial spread (see the module docstring)."""
+    via: str = ""
+    """The sensor the fit was made against (the reference, or a calibrated neighbour)."""
 
     @property
     def rotation_deg(self) -> float:
@@ -112,7 +159,32 @@ class Calibration:
             "rotation_deg": round(self.rotation_deg, 4),
             "translation_m": [round(float(v), 5) for v in self.to_reference[:3, 3]],
             "per_joint_residual_m": {k: round(v, 5) for k, v in self.per_joint_m.items()},
+            **{k: round(v, 5) for k, v in self.quality.items()},
+            **({"via": self.via} if self.via else {}),
         }
+
+    def refusal(self, config: CalibrationConfig) -> str | None:
+        """Why this fit is below the quality bar (module docstring, step 5), or None."""
+        q = self.quality
+        if self.inliers < config.min_frames:
+            return (f"only {self.inliers} inlier frames of {self.frames} paired "
+                    f"(need {config.min_frames})")  # fmt: skip
+        if self.inliers < config.min_inlier_share * max(self.frames - self.mirrored, 1):
+            return (f"only {self.inliers} of {self.frames - self.mirrored} paired, not "
+                    f"mirrored frames agree with the fit (need "
+                    f"{100 * config.min_inlier_share:.0f} %: clock offset wrong?)")  # fmt: skip
+        if not self.median_residual_m <= config.max_residual_m:
+            return (f"median residual {100 * self.median_residual_m:.1f} cm over "
+                    f"{100 * config.max_residual_m:.0f} cm")  # fmt: skip
+        if not q.get("rotation_spread_deg", 0.0) <= config.max_rotation_spread_deg:
+            return (f"rotation not pinned down: bootstrap spread "
+                    f"{q['rotation_spread_deg']:.1f} deg over "
+                    f"{config.max_rotation_spread_deg:g} deg")  # fmt: skip
+        if not q.get("translation_spread_m", 0.0) <= config.max_translation_spread_m:
+            return (f"translation not pinned down: bootstrap spread "
+                    f"{100 * q['translation_spread_m']:.1f} cm over "
+                    f"{100 * config.max_translation_spread_m:.0f} cm")  # fmt: skip
+        return None
 
 
 def rotation_angle_deg(rotation: np.ndarray) -> float:
@@ -159,21 +231,28 @@ def calibrate_pair(
     both: np.ndarray,
     skeleton: SkeletonModel,
     config: CalibrationConfig,
+    refine: np.ndarray | None = None,
 ) -> Calibration:
     """Fit ``other`` (frames, J, 3) onto ``reference`` over joints tracked in both (``both``,
-    frames x J); see the module docstring for the steps."""
+    frames x J); see the module docstring for the steps. ``refine`` (frames x J): the joints
+    of the final least squares when not ``both`` (every joint both track, limbs too)."""
     usable = both.sum(axis=1) >= config.min_joints
     ref, oth, mask = reference[usable], other[usable], both[usable]
-    if len(ref) < config.min_frames:
+    fine = mask if refine is None else refine[usable] | mask
+    if len(ref) < max(config.min_frames, 1):
         raise KinlogError(
-            f"only {len(ref)} frames where both sensors track at least "
-            f"{config.min_joints} joints; need {config.min_frames}"
+            f"only {len(ref)} paired frames where both sensors track at least "
+            f"{config.min_joints} calibration joints; need {config.min_frames} inlier frames"
         )
     src = np.where(mask[..., None], oth, np.nan)
     dst = np.where(mask[..., None], ref, np.nan)
     best = _ransac(src, dst, mask, config)
     mirrored = _opposite_facing(best, src, dst, skeleton)
     keep = _inlier_frames(best, src, dst, config) & ~mirrored
+    if refine is not None:
+        mask = fine
+        src = np.where(mask[..., None], oth, np.nan)
+        dst = np.where(mask[..., None], ref, np.nan)
     transform, joint_ok = best, mask & keep[:, None]
     for _ in range(2):
         transform = kabsch(src[joint_ok], dst[joint_ok])
@@ -187,14 +266,46 @@ def calibrate_pair(
         for j in range(residual.shape[1])
         if np.isfinite(residual[:, j]).any()
     }
+    inliers = int(keep.sum())
     return Calibration(
         transform,
-        float(np.nanmedian(residual)),
-        int(keep.sum()),
+        float(np.nanmedian(residual)) if np.isfinite(residual).any() else float("inf"),
+        inliers,
         len(ref),
         int(mirrored.sum()),
         per_joint,
+        _quality(transform, src, dst, joint_ok, keep, config),
     )
+
+
+def _quality(
+    transform: np.ndarray, src: np.ndarray, dst: np.ndarray, joint_ok: np.ndarray,
+    keep: np.ndarray, config: CalibrationConfig,
+) -> dict[str, float]:  # fmt: skip
+    """Bootstrap spread of the fit over the inlier frames (95th percentile of the rotation
+    angle and translation distance from ``transform``) and the spatial spread of those
+    frames (RMS distance of their joint centroids from the mean, metres): a subject who
+    never moved pins the translation less well."""
+    frames = np.flatnonzero(keep & joint_ok.any(axis=1))
+    if len(frames) < 2:
+        return {"rotation_spread_deg": float("inf"), "translation_spread_m": float("inf"),
+                "spatial_spread_m": 0.0}  # fmt: skip
+    rng = np.random.default_rng(config.seed + 1)
+    angles, shifts = [], []
+    for _ in range(config.bootstrap):
+        pick = rng.choice(frames, size=len(frames), replace=True)
+        ok = joint_ok[pick]
+        fit = kabsch(src[pick][ok], dst[pick][ok])
+        angles.append(rotation_angle_deg(fit[:3, :3].T @ transform[:3, :3]))
+        shifts.append(float(np.linalg.norm(fit[:3, 3] - transform[:3, 3])))
+    with np.errstate(invalid="ignore"):
+        centres = np.nanmean(np.where(joint_ok[frames, :, None], dst[frames], np.nan), axis=1)
+    spread = float(np.sqrt(np.nanmean(np.sum((centres - np.nanmean(centres, 0)) ** 2, 1))))
+    return {
+        "rotation_spread_deg": float(np.percentile(angles, 95)) if angles else 0.0,
+        "translation_spread_m": float(np.percentile(shifts, 95)) if shifts else 0.0,
+        "spatial_spread_m": spread,
+    }
 
 
 def _ransac(
@@ -239,56 +350,160 @@ def tracked_pairs(
     return (ref_tracking == TRACKED) & (other_tracking == TRACKED) & use
 
 
-def calibrate_session(
-    session: Session, reference: str | None = None, config: CalibrationConfig | None = None
-) -> dict[str, Calibration]:
-    """Every Kinect's transform to ``reference`` (default: the manifest's), from the sync
-    grid's paired frames in each sensor's own frame; saves the manifest with the new
-    reference, ``to_global`` and calibration residuals."""
+@dataclass
+class SensorOutcome:
+    """What calibration did with one Kinect: ``calibrated`` (new transform written),
+    ``kept`` (existing extrinsics kept; ``change`` says how far the new fit is from them),
+    or ``refused`` (``reason``; left uncalibrated)."""
+
+    status: str
+    fit: Calibration | None = None
+    reason: str = ""
+    change: dict[str, float] | None = None
+
+    def to_dict(self) -> dict[str, object]:
+        """The ``calibrate --json`` entry of this sensor."""
+        doc: dict[str, object] = {"status": self.status}
+        if self.fit is not None:
+            doc |= self.fit.to_dict()
+        if self.reason:
+            doc["reason"] = self.reason
+        if self.change is not None:
+            doc["change_from_kept"] = self.change
+        return doc
+
+
+def _pair(session: Session, plan: SyncPlan, a: int, b: int, config: CalibrationConfig,
+          views: list[SensorView]) -> Calibration:  # fmt: skip
+    """Fit Kinect ``b`` onto Kinect ``a`` (both by index) from their paired grid frames."""
+    both = np.flatnonzero((plan.rows[a] >= 0) & (plan.rows[b] >= 0))
+    if len(both):
+        both = both[np.linspace(0, len(both) - 1, min(len(both), MAX_FRAMES)).astype(int)]
+    ref_pos, ref_track = views[a].gather(plan.rows[a, both], local=True)
+    pos, track = views[b].gather(plan.rows[b, both], local=True)
+    every = (ref_track == TRACKED) & (track == TRACKED)
+    return calibrate_pair(ref_pos, pos, tracked_pairs(ref_track, track, session.skeleton),
+                          session.skeleton, config,
+                          every if config.all_joints
+                          and session.skeleton.name in REFINE_ON_EVERY_JOINT else None)  # fmt: skip
+
+
+def transform_change(old: np.ndarray, new: np.ndarray) -> dict[str, float]:
+    """How far transform ``new`` is from ``old``: rotation (deg) and translation (m)."""
+    return {"rotation_deg": round(rotation_angle_deg(old[:3, :3].T @ new[:3, :3]), 4),
+            "translation_m": round(float(np.linalg.norm(old[:3, 3] - new[:3, 3])), 5)}  # fmt: skip
+
+
+def calibrate_sensors(
+    session: Session,
+    reference: str | None = None,
+    config: CalibrationConfig | None = None,
+    force: bool = False,
+) -> dict[str, SensorOutcome]:
+    """Calibrate every non-reference Kinect (module docstring) and save the manifest; per
+    sensor what was done. Raises only for a bad ``reference``."""
     config = config or CalibrationConfig()
     manifest = session.manifest
     reference = reference or manifest.reference
-    if reference not in [s.name for s in manifest.kinects]:
+    names = [s.name for s in manifest.kinects]
+    if reference not in names:
         raise KinlogError(f"--reference {reference!r} is not a kinect of the session")
+    changed_reference = reference != manifest.reference
     manifest = replace(manifest, reference=reference)
     session.manifest = manifest
     plan = session.plan()
-    views = {v.spec.name: v for v in session.sensors()}
-    ref_index = [s.name for s in manifest.kinects].index(reference)
-    results = {}
-    for s, spec in enumerate(manifest.kinects):
-        if spec.name == reference:
-            continue
-        both = np.flatnonzero((plan.rows[ref_index] >= 0) & (plan.rows[s] >= 0))
-        both = (
-            both[np.linspace(0, len(both) - 1, min(len(both), MAX_FRAMES)).astype(int)]
-            if len(both)
-            else both
-        )
-        ref_pos, ref_track = views[reference].gather(plan.rows[ref_index, both], local=True)
-        pos, track = views[spec.name].gather(plan.rows[s, both], local=True)
-        try:
-            results[spec.name] = calibrate_pair(
-                ref_pos,
-                pos,
-                tracked_pairs(ref_track, track, session.skeleton),
-                session.skeleton,
-                config,
-            )
-        except KinlogError as err:
-            raise KinlogError(f"calibrating {spec.name} to {reference}: {err}") from err
+    views = session.sensors()
+    ref_index = names.index(reference)
+    placed: dict[int, np.ndarray] = {ref_index: np.eye(4)}  # sensor -> to reference
+    outcomes: dict[str, SensorOutcome] = {}
+    pending = [i for i in range(len(names)) if i != ref_index]
+    errors: dict[int, str] = {}
+    fits: dict[int, Calibration] = {}
+    tried: set[tuple[int, int]] = set()
+    progress = True
+    while pending and progress:
+        progress = False
+        for b in list(pending):
+            anchors = sorted(placed, key=lambda a: -int(np.count_nonzero(
+                (plan.rows[a] >= 0) & (plan.rows[b] >= 0))))  # fmt: skip
+            anchors.remove(ref_index)
+            anchors.insert(0, ref_index)  # the reference first, then the best overlap
+            for a in anchors:
+                if (a, b) in tried:
+                    continue
+                tried.add((a, b))
+                try:
+                    fit = _pair(session, plan, a, b, config, views)
+                except KinlogError as err:
+                    errors.setdefault(b, str(err))
+                    continue
+                why = fit.refusal(config)
+                if why is not None:
+                    if a == ref_index or b not in fits:
+                        errors[b], fits[b] = why, fit
+                    continue
+                to_ref = placed[a] @ fit.to_reference
+                fits[b] = replace(fit, to_reference=to_ref, via="" if a == ref_index
+                                  else names[a])  # fmt: skip
+                placed[b] = to_ref
+                pending.remove(b)
+                progress = True
+                break
     for spec in manifest.kinects:
-        fit = results.get(spec.name)
-        manifest = manifest.with_source(
-            replace(
-                spec,
-                to_global=np.eye(4) if fit is None else fit.to_reference,
-                calibration={} if fit is None else {"method": "skeleton", **fit.to_dict()},
+        i = names.index(spec.name)
+        if i == ref_index:
+            manifest = manifest.with_source(replace(
+                spec, to_global=np.eye(4), calibration={},
+                transform_source="given" if changed_reference else spec.origin))  # fmt: skip
+            continue
+        fit = fits.get(i)
+        had = spec.origin in ("calibration", "given") and not changed_reference
+        if i in placed and fit is not None:
+            if had and not force:
+                outcomes[spec.name] = SensorOutcome(
+                    "kept", fit, change=transform_change(spec.to_global, fit.to_reference)
+                )
+                continue
+            outcomes[spec.name] = SensorOutcome(
+                "calibrated",
+                fit,
+                change=transform_change(spec.to_global, fit.to_reference) if had else None,
             )
-        )
+            manifest = manifest.with_source(replace(
+                spec, to_global=fit.to_reference, transform_source="calibration",
+                calibration={"method": "skeleton", **fit.to_dict()}))  # fmt: skip
+        else:
+            reason = errors.get(i, "no usable frames")
+            outcomes[spec.name] = SensorOutcome("refused", fit, reason)
+            if had and not force:
+                continue  # a refused new fit does not throw away known extrinsics
+            record = {"method": "skeleton", "refused": reason,
+                      **({} if fit is None else fit.to_dict())}  # fmt: skip
+            manifest = manifest.with_source(
+                replace(spec, to_global=np.eye(4), transform_source="refused", calibration=record)
+            )
     manifest.save(session.directory)
     session.manifest = manifest
-    return results
+    return outcomes
+
+
+def calibrate_session(
+    session: Session,
+    reference: str | None = None,
+    config: CalibrationConfig | None = None,
+    force: bool = False,
+) -> dict[str, Calibration]:
+    """Every Kinect's transform to ``reference`` (default: the manifest's), from the sync
+    grid's paired frames in each sensor's own frame; saves the manifest with the new
+    reference, ``to_global`` and calibration residuals (see `calibrate_sensors`). Returns
+    the accepted fits; raises naming every refused sensor when none was accepted."""
+    outcomes = calibrate_sensors(session, reference, config, force)
+    accepted = {n: o.fit for n, o in outcomes.items()
+                if o.status in ("calibrated", "kept") and o.fit is not None}  # fmt: skip
+    if outcomes and not accepted:
+        reasons = "; ".join(f"{n}: {o.reason}" for n, o in outcomes.items())
+        raise KinlogError(f"no sensor calibrated to {session.manifest.reference}: {reasons}")
+    return accepted
 
 
 def calibration_error(session: Session) -> dict[str, dict[str, float]] | None:
