@@ -42,6 +42,8 @@ def calibrate_command(
         "refused": {n: o.reason for n, o in outcomes.items() if o.status == "refused"},
     }
     ok = not outcomes or any(o.status != "refused" for o in outcomes.values())
+    floor = session.estimate_floor() if ok else None
+    doc["floor"] = None if floor is None else floor.to_toml()
     if json_out:
         print(json.dumps(doc, indent=2))
     else:

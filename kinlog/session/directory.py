@@ -52,6 +52,7 @@ from kinlog.session.association import (
     torso_centres,
 )
 from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
+from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import (
     MANIFEST_NAME,
     Manifest,
@@ -227,6 +228,20 @@ class Session:
         if message and not self._warned:
             print(message, file=sys.stderr)
             self._warned = True
+
+    def floor(self) -> Floor | None:
+        """The floor plane and up direction stored in the manifest (``[floor]``), or None
+        when not estimated yet (see `estimate_floor`)."""
+        return Floor.from_toml(self.manifest.floor) if self.manifest.floor else None
+
+    def estimate_floor(self, save: bool = True) -> Floor | None:
+        """Estimate the floor from the data (``kinlog.session.floor``) and, with ``save``,
+        store it in the manifest; None when the session has no tracked feet."""
+        floor = estimate_floor(self)
+        if floor is not None and save:
+            self.manifest = replace(self.manifest, floor=floor.to_toml())
+            self.manifest.save(self.directory)
+        return floor
 
     @property
     def max_gap_s(self) -> float:
