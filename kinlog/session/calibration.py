@@ -83,6 +83,12 @@ CALIBRATION_JOINTS: dict[str, tuple[str, ...]] = {
     ),
 }
 
+# Another clock offset's fit must explain this many times the frames to replace the current
+# one; one within that factor, with a pose this far apart, makes the calibration ambiguous.
+CLEARLY_MORE = 1.25
+AMBIGUOUS_DEG = 5.0
+SAME_OFFSET_NS = 100_000_000
+
 # Skeletons whose final fit uses every joint both sensors track (CalibrationConfig.all_joints).
 REFINE_ON_EVERY_JOINT = ("kinect_v2",)
 
@@ -115,6 +121,11 @@ class CalibrationConfig:
     """Largest 95th-percentile bootstrap rotation difference of an accepted fit."""
     max_translation_spread_m: float = 0.04
     """Largest 95th-percentile bootstrap translation difference of an accepted fit."""
+    colocated_deg: float = 10.0
+    colocated_m: float = 0.3
+    """A fit within ``colocated_deg`` and ``colocated_m`` of the identity is refused: two
+    Kinects do not stand in one place looking one way, but a subject spinning at the
+    rig's centre seen with a clock offset a fraction of a turn wrong fits that way."""
     all_joints: bool = True
     """Final least squares over every joint both sensors track (limbs lengthen the lever
     arm of the rotation), not only the torso joints RANSAC and the mirror test use; for the
@@ -176,6 +187,11 @@ class Calibration:
         if not self.median_residual_m <= config.max_residual_m:
             return (f"median residual {100 * self.median_residual_m:.1f} cm over "
                     f"{100 * config.max_residual_m:.0f} cm")  # fmt: skip
+        if (rotation_angle_deg(self.to_reference[:3, :3]) < config.colocated_deg
+                and np.linalg.norm(self.to_reference[:3, 3]) < config.colocated_m):  # fmt: skip
+            return ("the fit puts the sensor where the other one stands, looking the same "
+                    "way: a subject turning in place with a wrong clock offset looks like "
+                    "that from every sensor")  # fmt: skip
         if not q.get("rotation_spread_deg", 0.0) <= config.max_rotation_spread_deg:
             return (f"rotation not pinned down: bootstrap spread "
                     f"{q['rotation_spread_deg']:.1f} deg over "
@@ -373,14 +389,35 @@ class SensorOutcome:
         return doc
 
 
+def _shifted_rows(plan: SyncPlan, a: int, b: int, shift_ns: int) -> tuple[np.ndarray,
+                                                                          np.ndarray]:  # fmt: skip
+    """Rows of ``a`` and ``b`` paired (nearest frame within half a grid period) when ``b``'s
+    clock is moved by ``shift_ns``: how calibration tries another clock offset."""
+    ta, tb = plan.sources[a].times_ns, plan.sources[b].times_ns + np.int64(shift_ns)
+    if not len(ta) or not len(tb):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    idx = np.clip(np.searchsorted(tb, ta), 1, max(len(tb) - 1, 1)) if len(tb) > 1 else \
+        np.zeros(len(ta), np.int64)  # fmt: skip
+    before = np.clip(idx - 1, 0, len(tb) - 1)
+    nearer = np.where(np.abs(tb[before] - ta) <= np.abs(tb[idx] - ta), before, idx)
+    close = np.abs(tb[nearer] - ta) <= plan.grid.period_ns / 2
+    return plan.sources[a].rows[close], plan.sources[b].rows[nearer[close]]
+
+
 def _pair(session: Session, plan: SyncPlan, a: int, b: int, config: CalibrationConfig,
-          views: list[SensorView]) -> Calibration:  # fmt: skip
-    """Fit Kinect ``b`` onto Kinect ``a`` (both by index) from their paired grid frames."""
-    both = np.flatnonzero((plan.rows[a] >= 0) & (plan.rows[b] >= 0))
-    if len(both):
-        both = both[np.linspace(0, len(both) - 1, min(len(both), MAX_FRAMES)).astype(int)]
-    ref_pos, ref_track = views[a].gather(plan.rows[a, both], local=True)
-    pos, track = views[b].gather(plan.rows[b, both], local=True)
+          views: list[SensorView], shift_ns: int | None = None) -> Calibration:  # fmt: skip
+    """Fit Kinect ``b`` onto Kinect ``a`` (both by index) from their paired grid frames (or,
+    with ``shift_ns``, their frames paired after moving ``b``'s clock by that much)."""
+    if shift_ns is None:
+        both = np.flatnonzero((plan.rows[a] >= 0) & (plan.rows[b] >= 0))
+        rows_a, rows_b = plan.rows[a, both], plan.rows[b, both]
+    else:
+        rows_a, rows_b = _shifted_rows(plan, a, b, shift_ns)
+    if len(rows_a):
+        pick = np.linspace(0, len(rows_a) - 1, min(len(rows_a), MAX_FRAMES)).astype(int)
+        rows_a, rows_b = rows_a[pick], rows_b[pick]
+    ref_pos, ref_track = views[a].gather(rows_a, local=True)
+    pos, track = views[b].gather(rows_b, local=True)
     every = (ref_track == TRACKED) & (track == TRACKED)
     return calibrate_pair(ref_pos, pos, tracked_pairs(ref_track, track, session.skeleton),
                           session.skeleton, config,
@@ -394,14 +431,57 @@ def transform_change(old: np.ndarray, new: np.ndarray) -> dict[str, float]:
             "translation_m": round(float(np.linalg.norm(old[:3, 3] - new[:3, 3])), 5)}  # fmt: skip
 
 
+def _other_offsets(
+    session: Session,
+    plan: SyncPlan,
+    ref: int,
+    b: int,
+    fit: Calibration,
+    candidates: list[int],
+    config: CalibrationConfig,
+    views: list[SensorView],
+    chosen: int | None = None,
+) -> tuple[str | None, int | None, Calibration]:
+    """Try ``b``'s other clock-offset candidates against the accepted ``fit``: returns (why
+    the fit is ambiguous or None, a better offset or None, the fit to use). A periodic
+    motion correlates at several lags; the right one pairs the same poses, so its fit
+    explains clearly more frames. Two lags explaining about as many frames with poses
+    ``AMBIGUOUS_DEG`` apart (a spin in place at the rig's centre) cannot be told apart."""
+    current = session.manifest.kinects[b].clock_offset_ns
+    best_offset, best = None, fit
+    current = chosen if chosen is not None else current
+    for offset in candidates:
+        if abs(offset - current) < SAME_OFFSET_NS:
+            continue
+        try:
+            base = session.manifest.kinects[b].clock_offset_ns
+            other = _pair(session, plan, ref, b, config, views, offset - base)
+        except KinlogError:
+            continue
+        if other.refusal(config) is not None:
+            continue
+        apart = rotation_angle_deg(other.to_reference[:3, :3].T @ best.to_reference[:3, :3])
+        if other.inliers > best.inliers * CLEARLY_MORE:
+            best_offset, best = offset, other
+        elif other.inliers * CLEARLY_MORE >= best.inliers and apart > AMBIGUOUS_DEG:
+            return (f"ambiguous: clock offsets {current / 1e6:.0f} ms and {offset / 1e6:.0f} "
+                    f"ms explain {best.inliers} and {other.inliers} frames with poses "
+                    f"{apart:.0f} deg apart (a periodic motion?)"), None, best  # fmt: skip
+    return None, best_offset, best
+
+
 def calibrate_sensors(
     session: Session,
     reference: str | None = None,
     config: CalibrationConfig | None = None,
     force: bool = False,
+    check_offsets: bool = True,
 ) -> dict[str, SensorOutcome]:
     """Calibrate every non-reference Kinect (module docstring) and save the manifest; per
-    sensor what was done. Raises only for a bad ``reference``."""
+    sensor what was done. Raises only for a bad ``reference``. ``check_offsets``: each fit
+    to the reference is tried at the sensor's other clock-offset candidates too
+    (`_other_offsets`): a clearly better one replaces the manifest's offset, an equally
+    good one with another pose refuses the sensor as ambiguous."""
     config = config or CalibrationConfig()
     manifest = session.manifest
     reference = reference or manifest.reference
@@ -420,6 +500,14 @@ def calibrate_sensors(
     errors: dict[int, str] = {}
     fits: dict[int, Calibration] = {}
     tried: set[tuple[int, int]] = set()
+    candidates: dict[str, list[int]] = {}
+    if check_offsets and len(names) > 1:
+        try:
+            candidates = {n: [e.offset_ns for e in c]
+                          for n, c in session.offset_candidates(count=4).items()}  # fmt: skip
+        except KinlogError:
+            candidates = {}
+    new_offsets: dict[int, int] = {}
     progress = True
     while pending and progress:
         progress = False
@@ -438,6 +526,28 @@ def calibrate_sensors(
                     errors.setdefault(b, str(err))
                     continue
                 why = fit.refusal(config)
+                if why is not None and candidates.get(names[b]):
+                    # Refused at the current offset: another candidate may pair the
+                    # right moments (a periodic motion's correlation peak was wrong).
+                    current = manifest.kinects[b].clock_offset_ns
+                    for offset in candidates[names[b]]:
+                        if abs(offset - current) < SAME_OFFSET_NS:
+                            continue
+                        try:
+                            alt = _pair(session, plan, a, b, config, views, offset - current)
+                        except KinlogError:
+                            continue
+                        if alt.refusal(config) is None and (
+                            why is None or alt.inliers > fit.inliers
+                        ):
+                            why, fit, new_offsets[b] = None, alt, offset
+                if why is None and candidates.get(names[b]):
+                    options = candidates[names[b]]
+                    why, better, fit = _other_offsets(
+                        session, plan, a, b, fit, options, config, views, new_offsets.get(b)
+                    )
+                    if better is not None:
+                        new_offsets[b] = better
                 if why is not None:
                     if a == ref_index or b not in fits:
                         errors[b], fits[b] = why, fit

@@ -77,6 +77,19 @@ def coarse_offset(ref: tuple[np.ndarray, np.ndarray],
                   other: tuple[np.ndarray, np.ndarray]) -> tuple[int, float]:  # fmt: skip
     """Offset (ns) to add to ``other``'s clock so its speed profile lines up with ``ref``'s,
     and the normalised correlation at that lag. Each argument: (times, speeds)."""
+    return coarse_offsets(ref, other, 1)[0]
+
+
+def coarse_offsets(
+    ref: tuple[np.ndarray, np.ndarray],
+    other: tuple[np.ndarray, np.ndarray],
+    count: int,
+    separation_ns: int = 500_000_000,
+) -> list[tuple[int, float]]:
+    """The ``count`` best offsets (ns) of ``other`` relative to ``ref``, best first, each a
+    local peak at least ``separation_ns`` from the better ones, with its correlation: a
+    periodic motion correlates at multiples of its period, and calibration tells those
+    apart (the wrong ones pair different poses)."""
     a, b = _resampled(*ref), _resampled(*other)
     size = 1 << int(np.ceil(np.log2(len(a) + len(b))))
     corr = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
@@ -86,9 +99,23 @@ def coarse_offset(ref: tuple[np.ndarray, np.ndarray],
     overlap = np.minimum(len(a), lags + len(b)) - np.maximum(0, lags)
     usable = overlap >= MIN_OVERLAP * min(len(a), len(b))
     normalised = np.where(usable, values / np.maximum(overlap, 1), -np.inf)
-    best = int(np.argmax(normalised))
-    offset = int(ref[0][0] - other[0][0]) + int(lags[best]) * STEP_NS
-    return offset, float(normalised[best])
+    base = int(ref[0][0] - other[0][0])
+    out: list[tuple[int, float]] = []
+    order = np.argsort(lags)  # lags in order, to find local maxima
+    sorted_values = normalised[order]
+    peak = np.ones(len(order), dtype=bool)
+    peak[1:] &= sorted_values[1:] >= sorted_values[:-1]
+    peak[:-1] &= sorted_values[:-1] >= sorted_values[1:]
+    local = np.zeros(len(order), dtype=bool)
+    local[order] = peak
+    ranked = np.argsort(-normalised)
+    for best in [int(ranked[0]), *(int(i) for i in ranked[1:] if local[i])]:
+        if not np.isfinite(normalised[best]) or len(out) == count:
+            break
+        offset = base + int(lags[best]) * STEP_NS
+        if all(abs(offset - o) >= separation_ns for o, _ in out):
+            out.append((offset, float(normalised[best])))
+    return out or [(base, float("nan"))]
 
 
 def refine_offset(ref_times: np.ndarray, times: np.ndarray, offset_ns: int) -> tuple[int, int]:
@@ -103,6 +130,16 @@ def refine_offset(ref_times: np.ndarray, times: np.ndarray, offset_ns: int) -> t
     if not close.any():
         return offset_ns, 0
     return offset_ns - int(np.median(diff[close])), int(close.sum())
+
+
+def offset_candidates(ref: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarray, np.ndarray],
+                      count: int = 3) -> list[OffsetEstimate]:  # fmt: skip
+    """The ``count`` best refined offsets (see `coarse_offsets`), best correlation first."""
+    out = []
+    for coarse, correlation in coarse_offsets(ref, other, count):
+        offset, pairs = refine_offset(ref[0], other[0], coarse)
+        out.append(OffsetEstimate(coarse, offset, correlation, pairs))
+    return out
 
 
 def estimate_offset(ref: tuple[np.ndarray, np.ndarray],

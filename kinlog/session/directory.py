@@ -51,7 +51,7 @@ from kinlog.session.association import (
     associate,
     torso_centres,
 )
-from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
+from kinlog.session.clock import OffsetEstimate, offset_candidates, speed_signal
 from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import (
     MANIFEST_NAME,
@@ -371,6 +371,13 @@ class Session:
     def estimate_offsets(self, body: int | None = None) -> dict[str, OffsetEstimate]:
         """Each non-reference Kinect's clock offset to the reference, from the motion (see
         ``kinlog.session.clock``); the reference keeps its manifest offset. Does not save."""
+        return {n: c[0] for n, c in self.offset_candidates(body, 1).items()}
+
+    def offset_candidates(
+        self, body: int | None = None, count: int = 3
+    ) -> dict[str, list[OffsetEstimate]]:
+        """Per non-reference Kinect, the ``count`` best clock offsets to the reference
+        (``kinlog.session.clock.offset_candidates``), best correlation first."""
         signals = {}
         for spec in self.manifest.kinects:
             _, table = self.source(spec.name)
@@ -383,7 +390,7 @@ class Session:
         reference = self.manifest.source(self.manifest.reference)
         ref_signal = signals.pop(reference.name)
         ref_signal = (ref_signal[0] + reference.clock_offset_ns, ref_signal[1])
-        return {name: estimate_offset(ref_signal, sig) for name, sig in signals.items()}
+        return {n: offset_candidates(ref_signal, sig, count) for n, sig in signals.items()}
 
     def set_offsets(self, offsets: dict[str, int]) -> None:
         """Store clock offsets (ns) in the manifest and save it."""
