@@ -105,6 +105,7 @@ class SessionEvaluation:
     unmapped: list[str]
     trajectory: Trajectory | None
     calibration_error: dict[str, dict[str, float]] | None = None  # against truth/, if any
+    coverage: dict[str, Any] | None = None  # observed share of the mocap's span (the take)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready, without the trajectory."""
@@ -112,6 +113,7 @@ class SessionEvaluation:
             "frames": self.frames,
             "calibration_error": self.calibration_error,
             "frames_evaluated": self.frames_evaluated,
+            "coverage": self.coverage,
             "mocap": self.mocap,
             "unmapped": self.unmapped,
             "alignment": None if self.alignment is None else self.alignment.to_dict(),
@@ -137,13 +139,17 @@ def fused_chunks(
     method in ``configs``, fused in lockstep by `Session.run`, n <= chunk grid frames at a
     time (a smoothing method's estimates are its smoothed ones)."""
     for block in session.run(configs, plan=plan, chunk=chunk):
-        yield block.start, block.t_ns, {
-            m: (
-                block.stacked(m, "position"),
-                np.stack([observed_joints(r) for r in results]),
-            )
-            for m, results in block.results.items()
-        }
+        yield (
+            block.start,
+            block.t_ns,
+            {
+                m: (
+                    block.stacked(m, "position"),
+                    np.stack([observed_joints(r) for r in results]),
+                )
+                for m, results in block.results.items()
+            },
+        )
 
 
 class SessionEvaluator:
@@ -234,6 +240,7 @@ class SessionEvaluator:
             unmapped=self.truth.unmapped,
             trajectory=self._trajectory(traces, truth_trace),
             calibration_error=calibration_error(self.session),
+            coverage=self.session.coverage(self.plan),
         )
 
     def _trajectory(
@@ -313,6 +320,12 @@ class Evaluation:
                 f"{format_cell(truth.overall.jitter_ms2)} m/s^2 and bone std "
                 f"{format_cell(truth.bone_std_cm, 3)} cm (the motion's and the mocap's share)"
             )
+            if s.coverage and s.coverage["span_frames"]:
+                c = s.coverage
+                notes.append(
+                    f"  - observed on {c['observed_frames']} of the {c['span_frames']} frames "
+                    f"of the {c['span']} span ({_pct(c['share'])})"
+                )
             if s.alignment is not None:
                 a = s.alignment
                 shift = ", ".join(f"{v:.4f}" for v in a.matrix[:3, 3])

@@ -229,6 +229,26 @@ class Session:
             print(message, file=sys.stderr)
             self._warned = True
 
+    def coverage(self, plan: SyncPlan | None = None) -> dict[str, object]:
+        """The fused body's observed share of the take (``SyncPlan.coverage``): the span is
+        the first mocap source's (first to last row), else every Kinect row's; observed
+        frames count calibrated Kinects only (what fusion uses)."""
+        plan = plan or self.plan()
+        specs = self.manifest.mocap[:1] or self.manifest.kinects
+        firsts, lasts = [], []
+        for spec in specs:
+            ts = session_times(spec.name, self.source(spec.name)[1].column("timestamp_ns")
+                               .to_numpy(), spec.clock_offset_ns)  # fmt: skip
+            if len(ts):
+                firsts.append(int(ts.min()))
+                lasts.append(int(ts.max()))
+        what = f"mocap {specs[0].name}" if self.manifest.mocap else "sources"
+        if not firsts:
+            return {"span": what, "span_s": 0.0, "span_frames": 0, "observed_frames": 0,
+                    "share": 0.0}  # fmt: skip
+        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
+        return plan.coverage((min(firsts), max(lasts)), what, usable)
+
     def floor(self) -> Floor | None:
         """The floor plane and up direction stored in the manifest (``[floor]``), or None
         when not estimated yet (see `estimate_floor`)."""
@@ -455,9 +475,7 @@ class Session:
         fused skeleton, reference and geometry. One place, so fuse, record and evaluate
         run the same thing."""
         geometry = (
-            self.geometry()
-            if len(self.manifest.kinects) - len(self.uncalibrated) > 1
-            else None
+            self.geometry() if len(self.manifest.kinects) - len(self.uncalibrated) > 1 else None
         )
         return make_method(
             name,
@@ -680,10 +698,7 @@ def create_session(
         raise KinlogError(f"--reference {reference!r} is not one of the --kinect names")
     extrinsics = load_calibration(calibration, names) if calibration else {}
     with new_session_directory(target) as staging:
-        specs = [
-            _convert_source(staging, n, p, role, extrinsics.get(n))
-            for n, p, role in inputs
-        ]
+        specs = [_convert_source(staging, n, p, role, extrinsics.get(n)) for n, p, role in inputs]
         Manifest(name or target.name, reference, tuple(specs)).save(staging)
     return Session(target)
 

@@ -225,6 +225,25 @@ class SyncPlan:
                 )  # fmt: skip
         return out
 
+    def coverage(self, span_ns: tuple[int, int], what: str,
+                 sensors: np.ndarray | None = None) -> dict[str, object]:  # fmt: skip
+        """How much of a span (the mocap's take, or the sources') the grid covers with
+        observations: ``span_frames`` frames at the grid rate fit in it, ``observed_frames``
+        grid frames inside it hold a row of the body from one of ``sensors`` (a bool mask
+        over the sensor axis; default every one). Counted against the span, not the grid,
+        so a sensor that lost a third of the take shows as a third missing."""
+        start, stop = span_ns
+        span_frames = int(np.floor((stop - start) / self.grid.period_ns)) + 1 if stop >= start \
+            else 0  # fmt: skip
+        t = self.grid.times()
+        inside = (t >= start - self.grid.period_ns / 2) & (t <= stop + self.grid.period_ns / 2)
+        rows = self.rows if sensors is None else self.rows[sensors]
+        observed = int(np.count_nonzero(inside & (rows >= 0).any(axis=0)))
+        observed = min(observed, span_frames)
+        return {"span": what, "span_s": round((stop - start) / 1e9, 3),
+                "span_frames": span_frames, "observed_frames": observed,
+                "share": round(observed / span_frames, 4) if span_frames else 0.0}  # fmt: skip
+
     def report(self) -> dict[str, object]:
         """The ``kinlog sync --json`` document: grid, pairs, unmatched per source, details."""
         per_source = {}
