@@ -162,7 +162,12 @@ def _inspect_session(directory: Path, json_out: bool) -> None:
                  f"fused skeleton {info['skeleton']}")  # fmt: skip
     for name, src in info["sources"].items():
         stdout.print(f"  {name}: {src['role']}, {src['file']}, clock offset "
-                     f"{src['clock_offset_ns'] / 1e6:.3f} ms")  # fmt: skip
+                     f"{src['clock_offset_ns'] / 1e6:.3f} ms, {src['calibration_state']} "
+                     f"({src['transform_source']})"
+                     + (", outside the session" if src["outside_session"] else ""))  # fmt: skip
+    if not info["calibrated"]:
+        stdout.print("  not calibrated: " + ", ".join(
+            n for n, st in info["calibration"].items() if st == "uncalibrated"))  # fmt: skip
     _print_summaries(results, json_out=False)
 
 
