@@ -16,7 +16,9 @@ question is only which tracks are the same person. The rules, in order:
    first (most shared buckets).
 2. **Never two at once.** Two tracks of the same sensor that share buckets are two people
    (or a ghost): they never end in one fused body. Exact duplicate rows (same body id and
-   timestamp) belong to their track and are counted as duplicates by sync, nothing else.
+   timestamp) belong to their track and are counted as duplicates by sync, nothing else;
+   so are rows a reader gave a new body id although they repeat another track's rows
+   exactly (same bucket, same torso), as KinectReader CSV duplicates come out.
 3. **Re-entry.** A group of tracks that starts after another ended (the person left every
    view, or every sensor re-identified them) continues it when its first position lies
    within ``gate_m + speed x gap`` of the other's last position extrapolated with its
@@ -129,30 +131,56 @@ class _Track:
 
 
 def _tracks(sensors: list[SensorRows]) -> tuple[list[_Track], list[np.ndarray]]:
-    """Every sensor's tracks and, per sensor, each row's track index (global numbering)."""
+    """Every sensor's tracks and, per sensor, each row's track index (global numbering).
+
+    A track whose every row repeats another track's row of the same sensor (same bucket,
+    same torso: a reader that gave an exact duplicate row its own body id) is that track."""
     tracks: list[_Track] = []
     row_track: list[np.ndarray] = []
     for s, sensor in enumerate(sensors):
         ids, inverse = np.unique(sensor.body, return_inverse=True)
-        row_track.append(inverse.astype(np.int64) + len(tracks))
-        if not len(ids):
-            continue
-        order = np.lexsort((sensor.frame, inverse))
-        tr, fr = inverse[order], sensor.frame[order]
-        bounds = np.flatnonzero(np.diff(tr)) + 1
-        for rows in np.split(order, bounds):
-            frames = sensor.frame[rows]
-            torso = sensor.torso[rows]
-            good = np.isfinite(torso).all(axis=1)
-            uniq, inv = np.unique(frames[good], return_inverse=True)
-            sums = np.zeros((len(uniq), 3))
-            np.add.at(sums, inv, torso[good])
-            counts = np.bincount(inv, minlength=len(uniq))[:, None]
-            tracks.append(_Track(s, sensor.group, uniq, sums / np.maximum(counts, 1),
-                                 int(frames.min()), int(frames.max()),
-                                 len(np.unique(frames))))  # fmt: skip
-        del tr, fr
+        local: list[_Track] = []
+        if len(ids):
+            order = np.lexsort((sensor.frame, inverse))
+            bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+            for rows in np.split(order, bounds):
+                local.append(_track(s, sensor, rows))
+        alias = np.arange(len(local))
+        for i, small in enumerate(local):
+            for j, big in enumerate(local):
+                if i != j and alias[j] == j and big.rows > small.rows and _duplicates(small, big):
+                    alias[i] = j
+                    break
+        kept = np.flatnonzero(alias == np.arange(len(local)))
+        index = np.full(len(local), -1, dtype=np.int64)
+        index[kept] = np.arange(len(kept)) + len(tracks)
+        row_track.append(index[alias[inverse]] if len(local) else np.zeros(0, np.int64))
+        tracks += [local[k] for k in kept]
     return tracks, row_track
+
+
+def _track(s: int, sensor: SensorRows, rows: np.ndarray) -> _Track:
+    """The track of ``sensor``'s ``rows`` (one body id): one mean torso per bucket."""
+    frames = sensor.frame[rows]
+    torso = sensor.torso[rows]
+    good = np.isfinite(torso).all(axis=1)
+    uniq, inv = np.unique(frames[good], return_inverse=True)
+    sums = np.zeros((len(uniq), 3))
+    np.add.at(sums, inv, torso[good])
+    counts = np.bincount(inv, minlength=len(uniq))[:, None]
+    return _Track(s, sensor.group, uniq, sums / np.maximum(counts, 1), int(frames.min()),
+                  int(frames.max()), len(np.unique(frames)))  # fmt: skip
+
+
+def _duplicates(small: _Track, big: _Track) -> bool:
+    """Every bucket of ``small`` is one of ``big``'s with the same torso (to 1 um)."""
+    if not len(small.frames) or small.first < big.first or small.last > big.last:
+        return False
+    _, ia, ib = np.intersect1d(small.frames, big.frames, assume_unique=True,
+                               return_indices=True)  # fmt: skip
+    return len(ia) == len(small.frames) and bool(
+        np.abs(small.torso[ia] - big.torso[ib]).max() < 1e-6
+    )
 
 
 def _shared(a: _Track, b: _Track) -> tuple[int, float]:

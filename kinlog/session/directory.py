@@ -77,7 +77,7 @@ CHUNK_FRAMES = 1024
 # Association labels are cached here, keyed by the manifest and the sources' size and mtime.
 CACHE_DIR = ".kinlog"
 ASSOCIATION_CACHE = "association.npz"
-ASSOCIATION_VERSION = 2  # bump when the association rules change: old caches are ignored
+ASSOCIATION_VERSION = 3  # bump when the association rules change: old caches are ignored
 CALIBRATED_ORIGINS = ("given", "calibration")
 
 

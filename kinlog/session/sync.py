@@ -233,7 +233,7 @@ class SyncPlan:
         over the sensor axis; default every one). Counted against the span, not the grid,
         so a sensor that lost a third of the take shows as a third missing."""
         start, stop = span_ns
-        span_frames = int(np.floor((stop - start) / self.grid.period_ns)) + 1 if stop >= start \
+        span_frames = round((stop - start) / self.grid.period_ns) + 1 if stop >= start \
             else 0  # fmt: skip
         t = self.grid.times()
         inside = (t >= start - self.grid.period_ns / 2) & (t <= stop + self.grid.period_ns / 2)
