@@ -12,7 +12,13 @@ from typer.testing import CliRunner
 
 from converters.skeletons import KINECT_V2
 from kinlog.cli import app
-from kinlog.session.calibration import calibrate_session, rotation_angle_deg
+from kinlog.session.calibration import (
+    apply,
+    calibrate_session,
+    kabsch,
+    rotation_angle_deg,
+    tracked_pairs,
+)
 from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.samples import SampleMotion, wave_motion, write_kinect_csv
 
@@ -47,6 +53,23 @@ def test_real_dual_azure_calibrates_under_2cm_and_records(
     assert all(sub["per_joint_residual_m"][j] < 0.03 for j in torso)
     manifest = open_session(session).manifest
     assert not np.allclose(manifest.source("sub").to_global, np.eye(4))
+    assert sub["status"] == "calibrated" and sub["rotation_spread_deg"] < 1.0
+    # Against a plain Kabsch fit over every paired frame's torso joints both track: on those
+    # very pairs (which the plain fit minimises) ours stays within 25 % of its residual.
+    opened = open_session(session)
+    plan = opened.plan()
+    both = np.flatnonzero((plan.rows >= 0).all(axis=0))
+    master, sub_view = opened.sensors()
+    ref_pos, ref_track = master.gather(plan.rows[0, both], local=True)
+    pos, track = sub_view.gather(plan.rows[1, both], local=True)
+    pairs = tracked_pairs(ref_track, track, opened.skeleton)
+    plain = kabsch(pos[pairs], ref_pos[pairs])
+    ours = manifest.source("sub").to_global
+
+    def residual(t: np.ndarray) -> float:
+        return float(np.median(np.linalg.norm(apply(t, pos[pairs]) - ref_pos[pairs], axis=1)))
+
+    assert residual(ours) <= 1.25 * residual(plain), (residual(ours), residual(plain))
     assert manifest.source("sub").calibration["median_residual_m"] == sub["median_residual_m"]
     out = tmp_path / "azure.rrd"
     result = runner.invoke(app, ["record", str(session), "-o", str(out)])
