@@ -351,7 +351,6 @@ def test_simulated_calibration_is_accurate_or_refused(tmp_path: Path, motion: st
     standing motion land within 3 degrees and 10 cm; a spin in place (every clock alias
     fits) is refused, never accepted wrong. The full sweep: benchmarks/bench_calibration.py."""
     from kinlog.session.calibration import calibrate_sensors, calibration_error
-
     from kinlog.simulate.rig import Rig
 
     simulate_session(tmp_path / "s", builtin_motion(motion, 15.0, 0), Rig(sensors=3, arc_deg=90),

@@ -36,7 +36,7 @@ def calibrate_command(
     sensors are listed with their reason and left out of fusion."""
     session = open_session(session_dir)
     outcomes = calibrate_sensors(session, reference, force=force)
-    doc = {
+    doc: dict[str, object] = {
         "reference": session.manifest.reference,
         "sensors": {name: o.to_dict() for name, o in outcomes.items()},
         "refused": {n: o.reason for n, o in outcomes.items() if o.status == "refused"},

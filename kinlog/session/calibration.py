@@ -566,29 +566,33 @@ def calibrate_sensors(
                 spec, to_global=np.eye(4), calibration={},
                 transform_source="given" if changed_reference else spec.origin))  # fmt: skip
             continue
-        fit = fits.get(i)
+        result = fits.get(i)
         had = spec.origin in ("calibration", "given") and not changed_reference
-        if i in placed and fit is not None:
+        if i in placed and result is not None:
             if had and not force:
                 outcomes[spec.name] = SensorOutcome(
-                    "kept", fit, change=transform_change(spec.to_global, fit.to_reference)
+                    "kept", result, change=transform_change(spec.to_global, result.to_reference)
                 )
                 continue
             outcomes[spec.name] = SensorOutcome(
                 "calibrated",
-                fit,
-                change=transform_change(spec.to_global, fit.to_reference) if had else None,
+                result,
+                change=transform_change(spec.to_global, result.to_reference) if had else None,
             )
+            record = {"method": "skeleton", **result.to_dict()}
+            offset = spec.clock_offset_ns
+            if i in new_offsets:  # the fit found the clock offset that pairs the same poses
+                record["clock_offset_was_ns"], offset = offset, new_offsets[i]
             manifest = manifest.with_source(replace(
-                spec, to_global=fit.to_reference, transform_source="calibration",
-                calibration={"method": "skeleton", **fit.to_dict()}))  # fmt: skip
+                spec, to_global=result.to_reference, transform_source="calibration",
+                calibration=record, clock_offset_ns=offset))  # fmt: skip
         else:
             reason = errors.get(i, "no usable frames")
-            outcomes[spec.name] = SensorOutcome("refused", fit, reason)
+            outcomes[spec.name] = SensorOutcome("refused", result, reason)
             if had and not force:
                 continue  # a refused new fit does not throw away known extrinsics
             record = {"method": "skeleton", "refused": reason,
-                      **({} if fit is None else fit.to_dict())}  # fmt: skip
+                      **({} if result is None else result.to_dict())}  # fmt: skip
             manifest = manifest.with_source(
                 replace(spec, to_global=np.eye(4), transform_source="refused", calibration=record)
             )

@@ -54,7 +54,6 @@ from kinlog.session.association import (
 from kinlog.session.clock import OffsetEstimate, offset_candidates, speed_signal
 from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import (
-    MANIFEST_NAME,
     Manifest,
     SourceSpec,
     check_name,
@@ -269,9 +268,13 @@ class Session:
         return self.manifest.max_gap_s or MAX_GAP_S
 
     def _association_key(self) -> str:
-        """What the association depends on: the manifest and every Kinect file's size and
-        mtime (a replaced or edited file, a new offset or calibration: a new key)."""
-        parts = [f"v{ASSOCIATION_VERSION}", (self.directory / MANIFEST_NAME).read_text("utf-8")]
+        """What the association depends on: the reference, every Kinect's file, offset,
+        transform and its source, and each file's size and mtime (a replaced or edited
+        file, a new offset or calibration: a new key)."""
+        m = self.manifest  # as in memory: a manifest set but not saved keys differently
+        parts = [f"v{ASSOCIATION_VERSION}", m.reference, json.dumps(
+            [[s.name, s.file, s.clock_offset_ns, s.to_global.tolist(), s.origin]
+             for s in m.kinects])]  # fmt: skip
         for spec in self.manifest.kinects:
             self.source(spec.name)  # validates: a missing file is a one-line error
             stat = (self.directory / spec.file).stat()
