@@ -280,6 +280,10 @@ def sync(
         return
     grid = report["grid"]
     stdout.print(f"grid: {grid['frames']} frames at {grid['rate_hz']:.3f} Hz")  # type: ignore[index]
+    segments = grid["segments"]  # type: ignore[index]
+    if len(segments) > 1:
+        stdout.print(f"grid in {len(segments)} segments: every sensor was silent longer than "
+                     "the gap bound between them (max_gap_s)")  # fmt: skip
     for name, est in offsets.items():
         stdout.print(f"offset {name}: {est['offset_ms']:.3f} ms (coarse {est['coarse_ms']:.3f}, "
                      f"correlation {est['correlation']:.2f})")  # fmt: skip
