@@ -7,6 +7,15 @@ sensor compared with ``truth/extrinsics.toml``.
 Prints one line per (motion, seed, sensor) and the totals the issue's bar asks for: the
 share of non-reference sensors within 3 degrees and 10 cm, refusals (with reasons), any
 accepted sensor over 10 degrees or 20 cm (must be none) and aborted motions (must be none).
+
+Measured (30 s, seeds 0 and 1, 5 sensors over 180 degrees; a loaded 2-core machine, 133 s):
+56 non-reference sensors, 19 within 3 degrees and 10 cm, none accepted outside that, 37
+refused with a reason, none aborted. Per motion, within / sensors: kick 6/8, punch 7/8,
+cross_arms 6/8 (every accepted one under 2.3 degrees and 11 cm; the refusals are the side-on
+sensors at +-90 degrees, bootstrap spread over 1 degree); walk_circle 0/8 and spin 0/8 (the
+speed correlation gives clock offsets seconds off for constant-speed gait and turning; every
+offset candidate is tried and refused: too few agreeing frames, or co-located/ambiguous);
+the shared BVH clips 0/16 (0.6 s and 8.9 s of motion: too few inlier frames).
 """
 
 from __future__ import annotations

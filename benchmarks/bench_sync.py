@@ -12,6 +12,13 @@ one-id shortcut) and times ``associate`` and the legacy loop (copied below from 
 Part 2 simulates a 10-minute walk_circle session, runs ``kinlog sync`` (which writes
 ``.kinlog/association.npz``), then times ``Session.association()`` cold (cache removed) and
 warm, and ``kinlog evaluate`` / ``kinlog record`` with and without the cache.
+
+Measured on a shared 2-core machine (load ~8): tracks 68k / 25k / 36k grid frames/s on 1 /
+10 / 60 minutes (0.03 / 0.7 / 3.0 s, peak 0.8 / 7.4 / 45 MB: the rows themselves, no
+per-frame state), the per-frame loop 235 / 230 / 321 frames/s (7.7 / 78 / 336 s, peak 0.8 /
+8.1 / 49 MB): x100 and more. Association of the simulated 10-minute session costs 0.2 s cold,
+so the cache saves next to nothing any more (evaluate 68 s with, 76 s without; record 21.6 s
+with, 20.4 s without: noise on this machine).
 """
 
 from __future__ import annotations
