@@ -73,16 +73,20 @@ def main() -> None:
                 except KinlogError as err:
                     aborted.append(f"{m} seed {seed}: {err}")
     for r in rows:
-        print(f"{r['motion']:<40} {r['seed']} {r['sensor']:<8} {r['status']:<10} "
-              f"{r['rotation_deg']!s:>9} deg {r['translation_m']!s:>9} m  {r['reason']}")
+        print(
+            f"{r['motion']:<40} {r['seed']} {r['sensor']:<8} {r['status']:<10} "
+            f"{r['rotation_deg']!s:>9} deg {r['translation_m']!s:>9} m  {r['reason']}"
+        )
     accepted = [r for r in rows if r["status"] == "calibrated"]
     good = [r for r in accepted if r["rotation_deg"] <= 3 and r["translation_m"] <= 0.10]
     bad = [r for r in accepted if r["rotation_deg"] > 10 or r["translation_m"] > 0.20]
     refused = [r for r in rows if r["status"] == "refused"]
-    print(f"\n{len(rows)} non-reference sensors: {len(good)} within 3 deg and 10 cm "
-          f"({100 * len(good) / max(len(rows), 1):.0f} %), {len(accepted) - len(good)} accepted "
-          f"outside that, {len(refused)} refused, {len(bad)} accepted over 10 deg or 20 cm; "
-          f"{len(aborted)} aborted; {time.perf_counter() - start:.0f} s")
+    print(
+        f"\n{len(rows)} non-reference sensors: {len(good)} within 3 deg and 10 cm "
+        f"({100 * len(good) / max(len(rows), 1):.0f} %), {len(accepted) - len(good)} accepted "
+        f"outside that, {len(refused)} refused, {len(bad)} accepted over 10 deg or 20 cm; "
+        f"{len(aborted)} aborted; {time.perf_counter() - start:.0f} s"
+    )
     for line in aborted:
         print("aborted:", line)
 

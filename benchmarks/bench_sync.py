@@ -60,6 +60,8 @@ def synthetic_rows(minutes: float, seed: int = 0) -> list[SensorRows]:
 
 # ---- the per-frame loop association replaced (kinlog commit 0e12daf), for comparison ----
 GATE_M, SPEED_MPS, EXPIRE_S = 0.5, 2.0, 10.0
+
+
 def legacy_associate(
     sensors: list[SensorRows],
     period_s: float,
