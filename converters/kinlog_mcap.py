@@ -203,17 +203,32 @@ TRANSFORM_JSON_SCHEMA: dict[str, Any] = {
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """The unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
+    """The unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix.
+
+    Shepperd's method: the largest of the four squared components is taken from the
+    diagonal and the other three from the off-diagonal sums divided by it, so every component
+    keeps float64 precision (square roots of all four lose half the digits of the small
+    ones: 1e-8 where the rotation is near a quarter turn)."""
     m = np.asarray(rotation, dtype=np.float64)
-    w = 0.5 * np.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2]))
-    x = 0.5 * np.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2]))
-    y = 0.5 * np.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2]))
-    z = 0.5 * np.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2]))
-    x = float(np.copysign(x, m[2, 1] - m[1, 2]))
-    y = float(np.copysign(y, m[0, 2] - m[2, 0]))
-    z = float(np.copysign(z, m[1, 0] - m[0, 1]))
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    squares = (1 + trace, 1 + m[0, 0] - m[1, 1] - m[2, 2], 1 - m[0, 0] + m[1, 1] - m[2, 2],
+               1 - m[0, 0] - m[1, 1] + m[2, 2])  # fmt: skip
+    k = int(np.argmax(squares))
+    r = 2.0 * float(np.sqrt(squares[k]))  # 4 |component k|
+    c = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1],  # 4w (x, y, z)
+                  m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1]]) / r  # 4 xy, xz, yz
+    if k == 0:
+        w, x, y, z = r / 4, c[0], c[1], c[2]
+    elif k == 1:
+        x, w, y, z = r / 4, c[0], c[3], c[4]
+    elif k == 2:
+        y, w, x, z = r / 4, c[1], c[3], c[5]
+    else:
+        z, w, x, y = r / 4, c[2], c[4], c[5]
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
     norm = float(np.sqrt(x * x + y * y + z * z + w * w))
-    return x / norm, y / norm, z / norm, float(w) / norm
+    return float(x) / norm, float(y) / norm, float(z) / norm, float(w) / norm
 
 
 def frame_transform(parent: str, child: str, pose: np.ndarray, t_ns: int) -> dict[str, Any]:

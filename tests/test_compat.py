@@ -35,13 +35,25 @@ def test_a_010_manifest_has_no_version_and_is_migrated(old_session: Path) -> Non
     assert manifest.kinlog_version == "0.1.0"
 
 
-def test_a_010_session_fuses_like_its_own_fused_file(old_session: Path) -> None:
-    fused = kinlog.open_session(old_session).fuse("default")
+def test_a_010_session_fuses_like_its_own_fused_file(
+    old_session: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """0.1.0 fused both Kinects of an identity-transform session; now an identity transform is
+    a placeholder (an uncalibrated sensor, left out with a warning). Marked as given
+    extrinsics, the old session fuses exactly as 0.1.0 did."""
     with ArrowReader(OLD / "fused.arrow") as reader:
         before = positions_array(reader.read_all())
-    assert fused.position.shape == before.shape == (60, 25, 3)
-    # the fusion method changed nothing for a clean two-sensor take: same estimate
-    np.testing.assert_allclose(fused.position, before, atol=1e-5)
+    alone = kinlog.open_session(old_session).fuse("default")
+    assert "kinect1 is not calibrated and left out of fusion" in capfd.readouterr().err
+    assert alone.position.shape == before.shape == (60, 25, 3)
+    manifest = old_session / MANIFEST_NAME
+    text = manifest.read_text().replace(
+        'name = "kinect1"\n', 'name = "kinect1"\ntransform_source = "given"\n'
+    )
+    manifest.write_text(text)
+    both = kinlog.open_session(old_session).fuse("default")
+    np.testing.assert_allclose(both.position, before, atol=1e-5)  # float32 on disk
+    assert not np.allclose(alone.position, before, atol=1e-5)  # one sensor is not two
 
 
 def test_saving_writes_the_current_version_and_reads_back(old_session: Path) -> None:

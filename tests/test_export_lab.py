@@ -87,7 +87,7 @@ def test_trc_lab_frame_is_the_floor_frame_y_up(simulated: dict) -> None:
     want = in_lab(fused, simulated["floor"].to_lab(z_up=False))
     np.testing.assert_allclose(mm[:, :25] / 1000, want, atol=F32)
     # independent of the transform: heights along y are heights above the floor plane
-    np.testing.assert_allclose(mm[:, :25, 1] / 1000, simulated["floor"].height(fused), atol=F32)
+    np.testing.assert_allclose(mm[:, :25, 1] / 1000, simulated["floor"].height_of(fused), atol=F32)
     assert (mm[:, HEAD, 1] > mm[:, FEET, 1].max(axis=1) + 1000).all()  # head > 1 m above feet
     assert np.nanpercentile(mm[:, FEET, 1], 2) == pytest.approx(0, abs=30)  # soles on the floor
 
@@ -127,7 +127,7 @@ def test_c3d_lab_frame_z_up_and_labelled_on_read_back(simulated: dict) -> None:
     # C3D float32 mm on top of the Arrow's float32: two roundings
     np.testing.assert_allclose(got, in_lab(fused, simulated["floor"].to_lab(z_up=True)),
                                atol=2 * F32)  # fmt: skip
-    np.testing.assert_allclose(got[..., 2], simulated["floor"].height(fused), atol=2 * F32)
+    np.testing.assert_allclose(got[..., 2], simulated["floor"].height_of(fused), atol=2 * F32)
     assert (got[:, HEAD, 2] > got[:, FEET, 2].max(axis=1) + 1.0).all()
     import ezc3d
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from converters.skeletons import AZURE_KINECT, KINECT_V2
-from kinlog.session.floor import Floor, estimate_floor
+from kinlog.session.floor import Floor, floor_from_points
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -42,12 +42,12 @@ def test_a_tilted_floor_is_recovered() -> None:
     up /= np.linalg.norm(up)
     floor_point = np.array([0.3, -1.2, 2.5])
     positions, tracked = _standing(500, up, floor_point, rng)
-    floor = estimate_floor(positions, tracked, KINECT_V2)
+    floor = floor_from_points(positions, tracked, KINECT_V2)
     assert floor is not None
     assert np.degrees(np.arccos(np.clip(floor.up @ up, -1, 1))) < 1.5
     # the floor plane passes within 2 cm of the true one, under the subject
     assert abs((floor.origin - floor_point) @ up) < 0.02
-    heights = floor.height(positions[:, KINECT_V2.index("Head")])
+    heights = floor.height_of(positions[:, KINECT_V2.index("Head")])
     assert abs(np.median(heights) - 1.7) < 0.03
 
 
@@ -68,4 +68,4 @@ def test_lab_frames_are_rigid_and_put_up_on_y_or_z() -> None:
 def test_no_estimate_without_feet() -> None:
     positions = np.zeros((50, AZURE_KINECT.n_joints, 3))
     tracked = np.zeros((50, AZURE_KINECT.n_joints), dtype=bool)
-    assert estimate_floor(positions, tracked, AZURE_KINECT) is None
+    assert floor_from_points(positions, tracked, AZURE_KINECT) is None

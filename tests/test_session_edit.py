@@ -96,7 +96,8 @@ def test_add_then_remove_sources(azure: Path, shared_data: Path, tmp_path: Path)
     run("session", "remove", str(session), "k2", "--reference", "master")
     opened = open_session(session)
     assert opened.manifest.reference == "master" and len(opened.manifest.sources) == 1
-    assert sorted(p.name for p in session.iterdir()) == ["master.arrow", "session.toml"]
+    visible = sorted(p.name for p in session.iterdir() if not p.name.startswith("."))
+    assert visible == ["master.arrow", "session.toml"]  # .kinlog/ holds caches only
     assert "last Kinect" in fails("session", "remove", str(session), "master")
     assert "no source 'ghost'" in fails("session", "remove", str(session), "ghost")
 

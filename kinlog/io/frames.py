@@ -26,7 +26,7 @@ from converters.kinlog_mcap import z_up as z_up_rotation
 from converters.schema import TRACKED
 from kinlog.errors import KinlogError
 from kinlog.session.directory import Session
-from kinlog.session.floor import Floor, estimate_floor
+from kinlog.session.floor import Floor, floor_from_points
 
 FRAMES = ("lab", "camera")
 
@@ -64,7 +64,7 @@ def reference_floor(session: Session) -> Floor | None:
     n = view.table.num_rows
     rows = np.unique(np.linspace(0, n - 1, min(n, REFERENCE_FLOOR_ROWS)).astype(np.int64))
     points, states = view.gather(rows)
-    return estimate_floor(points, states == TRACKED, session.skeleton)
+    return floor_from_points(points, states == TRACKED, session.skeleton)
 
 
 def output_frame(session: Session, frame: str = "lab", z_up: bool = False) -> OutputFrame:

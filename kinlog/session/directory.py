@@ -12,11 +12,14 @@ mapped columns, so memory stays bounded by the chunk, not the session.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 import tomllib
+from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -30,7 +33,6 @@ from converters.arrow_file import ArrowReader, write_arrow
 from converters.registry import open_reader
 from converters.schema import (
     COORDINATES,
-    TRACKED,
     StreamMeta,
     positions_array,
     take_rows,
@@ -53,19 +55,35 @@ from kinlog.session.association import (
     Association,
     SensorRows,
     associate,
-    associate_each,
     torso_centres,
 )
-from kinlog.session.clock import OffsetEstimate, estimate_offset, speed_signal
+from kinlog.session.clock import OffsetEstimate, offset_candidates, speed_signal
 from kinlog.session.floor import Floor, estimate_floor
-from kinlog.session.manifest import Manifest, SourceSpec, load_manifest, rigid_transform
-from kinlog.session.sync import SourceFrames, SyncPlan, plan_sync, source_frames
+from kinlog.session.manifest import (
+    Manifest,
+    SourceSpec,
+    check_name,
+    load_manifest,
+    rigid_transform,
+)
+from kinlog.session.sync import (
+    MAX_GAP_S,
+    SourceFrames,
+    SyncPlan,
+    check_rate,
+    plan_sync,
+    session_times,
+    source_frames,
+)
 
 # Grid frames gathered per chunk: large enough to amortise the per-chunk take, small enough
 # that a chunk of five sensors' positions stays near 1 MB.
 CHUNK_FRAMES = 1024
-FLOOR_ROWS = 20_000
-"""Rows of each sensor sampled (evenly over the session) for the floor estimate."""
+# Association labels are cached here, keyed by the manifest and the sources' size and mtime.
+CACHE_DIR = ".kinlog"
+ASSOCIATION_CACHE = "association.npz"
+ASSOCIATION_VERSION = 3  # bump when the association rules change: old caches are ignored
+CALIBRATED_ORIGINS = ("given", "calibration")
 
 
 def fusion_model(models: list[SkeletonModel]) -> SkeletonModel:
@@ -115,6 +133,9 @@ class Session:
         self._tables: dict[str, tuple[StreamMeta, pa.Table]] = {}
         self._association: Association | None = None
         self._readers: list[ArrowReader] = []
+        self._warned = False
+        self.association_cached = False
+        """Whether the last association came from the session's cache (no recomputation)."""
 
     @property
     def manifest(self) -> Manifest:
@@ -171,38 +192,182 @@ class Session:
         for reader in self._readers:
             reader.release_pages()
 
+    def calibration_state(self) -> dict[str, str]:
+        """Per Kinect: ``reference`` (the global frame itself), ``calibrated`` (its
+        ``to_global`` was given or estimated) or ``uncalibrated`` (an identity placeholder,
+        or a calibration refused for quality): the latter are left out of fusion."""
+        reference = self.manifest.reference
+        return {
+            s.name: "reference" if s.name == reference
+            else "calibrated" if s.origin in CALIBRATED_ORIGINS else "uncalibrated"
+            for s in self.manifest.kinects
+        }  # fmt: skip
+
+    @property
+    def uncalibrated(self) -> list[str]:
+        """The Kinects not in the global frame (see `calibration_state`)."""
+        return [n for n, state in self.calibration_state().items() if state == "uncalibrated"]
+
     @property
     def calibrated(self) -> bool:
-        """Whether the Kinects share one frame: a single Kinect, or any transform set."""
-        kinects = self.manifest.kinects
-        return len(kinects) == 1 or any(not np.allclose(s.to_global, np.eye(4)) for s in kinects)
+        """Whether every Kinect is in the global frame: the reference (a single Kinect) and
+        every other one with a given or estimated transform. Per sensor: `calibration_state`."""
+        return not self.uncalibrated
+
+    def readiness_warning(self) -> str | None:
+        """One line saying why fusion of this session is not what it seems, or None: the
+        uncalibrated Kinects of a multi-sensor session are left out of fusion."""
+        missing = self.uncalibrated
+        if not missing:
+            return None
+        return (
+            f"warning: session {self.manifest.name!r}: {', '.join(missing)} "
+            f"{'is' if len(missing) == 1 else 'are'} not calibrated and left out of fusion "
+            f"({len(self.manifest.kinects) - len(missing)} of {len(self.manifest.kinects)} "
+            "Kinects fused); run 'kinlog calibrate'"
+        )
+
+    def warn_if_not_ready(self) -> None:
+        """Print `readiness_warning` on stderr, once per opened session."""
+        message = self.readiness_warning()
+        if message and not self._warned:
+            print(message, file=sys.stderr)
+            self._warned = True
+
+    def coverage(self, plan: SyncPlan | None = None) -> dict[str, object]:
+        """The fused body's observed share of the take (``SyncPlan.coverage``): the span is
+        the first mocap source's (first to last row), else every Kinect row's; observed
+        frames count calibrated Kinects only (what fusion uses)."""
+        plan = plan or self.plan()
+        specs = self.manifest.mocap[:1] or self.manifest.kinects
+        firsts, lasts = [], []
+        for spec in specs:
+            ts = session_times(spec.name, self.source(spec.name)[1].column("timestamp_ns")
+                               .to_numpy(), spec.clock_offset_ns)  # fmt: skip
+            if len(ts):
+                firsts.append(int(ts.min()))
+                lasts.append(int(ts.max()))
+        what = f"mocap {specs[0].name}" if self.manifest.mocap else "sources"
+        if not firsts:
+            return {"span": what, "span_s": 0.0, "span_frames": 0, "observed_frames": 0,
+                    "share": 0.0}  # fmt: skip
+        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
+        return plan.coverage((min(firsts), max(lasts)), what, usable)
+
+    def floor(self) -> Floor | None:
+        """The floor plane and up direction: the manifest's (``[floor]``, written by
+        ``kinlog calibrate``), else estimated from the data now (not saved; computed once per
+        opened session); None when the session shows no tracked feet."""
+        if self.manifest.floor:
+            return Floor.from_toml(self.manifest.floor)
+        if not hasattr(self, "_floor_estimate"):
+            self._floor_estimate = self.estimate_floor(save=False)
+        return self._floor_estimate
+
+    def estimate_floor(self, save: bool = True) -> Floor | None:
+        """Estimate the floor from the data (``kinlog.session.floor``) and, with ``save``,
+        store it in the manifest; None when the session has no tracked feet."""
+        floor = estimate_floor(self)
+        if floor is not None and save:
+            self.manifest = replace(self.manifest, floor=floor.to_toml())
+            self.manifest.save(self.directory)
+        return floor
+
+    @property
+    def max_gap_s(self) -> float:
+        """Sync's gap bound: the manifest's ``max_gap_s``, else `MAX_GAP_S`."""
+        return self.manifest.max_gap_s or MAX_GAP_S
+
+    def _association_key(self) -> str:
+        """What the association depends on: the reference, every Kinect's file, offset,
+        transform and its source, and each file's size and mtime (a replaced or edited
+        file, a new offset or calibration: a new key)."""
+        m = self.manifest  # as in memory: a manifest set but not saved keys differently
+        parts = [f"v{ASSOCIATION_VERSION}", m.reference, json.dumps(
+            [[s.name, s.file, s.clock_offset_ns, s.to_global.tolist(), s.origin]
+             for s in m.kinects])]  # fmt: skip
+        for spec in self.manifest.kinects:
+            self.source(spec.name)  # validates: a missing file is a one-line error
+            stat = (self.directory / spec.file).stat()
+            parts.append(f"{spec.name}:{spec.file}:{stat.st_size}:{stat.st_mtime_ns}")
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+    def _cached_association(self, key: str) -> Association | None:
+        path = self.directory / CACHE_DIR / ASSOCIATION_CACHE
+        try:
+            with np.load(path) as data:
+                if str(data["key"]) != key:
+                    return None
+                bounds = np.cumsum(data["lengths"])[:-1]
+                labels = list(np.split(data["labels"], bounds))
+                counts = Counter(dict(zip(data["bodies"].tolist(), data["counts"].tolist(),
+                                          strict=True)))  # fmt: skip
+        except (OSError, KeyError, ValueError):
+            return None
+        if [len(x) for x in labels] != [self.source(s.name)[1].num_rows
+                                        for s in self.manifest.kinects]:  # fmt: skip
+            return None
+        return Association(labels, counts)
+
+    def _store_association(self, key: str, association: Association) -> None:
+        """Save the labels for the next command; a read-only session just recomputes."""
+        folder = self.directory / CACHE_DIR
+        try:
+            folder.mkdir(exist_ok=True)
+            tmp = folder / f".{ASSOCIATION_CACHE}.{os.getpid()}.npz"
+            bodies = sorted(association.observations)
+            np.savez(
+                tmp,
+                key=np.array(key),
+                lengths=np.array([len(x) for x in association.labels], dtype=np.int64),
+                labels=np.concatenate(association.labels or [np.zeros(0, np.int64)]),
+                bodies=np.array(bodies, dtype=np.int64),
+                counts=np.array([association.observations[b] for b in bodies], dtype=np.int64),
+            )
+            tmp.replace(folder / ASSOCIATION_CACHE)
+        except OSError:
+            pass
 
     def association(self) -> Association:
-        """Fused body ids of every row (see ``kinlog.session.association``), computed once."""
-        if self._association is None:
-            reference = self.source(self.manifest.reference)
-            ref_ts = reference[1].column("timestamp_ns").to_numpy()
-            rate = reference[0].rate_hz or 1e9 / float(np.median(np.diff(ref_ts)))
-            start = (
-                int(ref_ts.min()) + self.manifest.source(self.manifest.reference).clock_offset_ns
-            )
-            rows = []
-            for spec in self.manifest.kinects:
-                _, table = self.source(spec.name)
-                ts = table.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
-                torso = torso_centres(table, self.skeleton_of(spec.name).torso, spec.to_global)
-                self.release_pages()
-                rows.append(
-                    SensorRows(
-                        spec.name,
-                        np.floor((ts - start) * rate / 1e9 + 0.5).astype(np.int64),
-                        table.column("body_id").to_numpy(),
-                        torso,
-                    )
+        """Fused body ids of every row (see ``kinlog.session.association``): computed once
+        per manifest and source files, and cached in ``DIR/.kinlog/association.npz`` so
+        sync, fuse, record and evaluate share one computation."""
+        if self._association is not None:
+            return self._association
+        key = self._association_key()
+        cached = self._cached_association(key)
+        self.association_cached = cached is not None
+        if cached is not None:
+            self._association = cached
+            return cached
+        reference = self.source(self.manifest.reference)
+        ref_spec = self.manifest.source(self.manifest.reference)
+        ref_ts = session_times(ref_spec.name, reference[1].column("timestamp_ns").to_numpy(),
+                               ref_spec.clock_offset_ns)  # fmt: skip
+        if len(ref_ts) < 2 and not reference[0].rate_hz:
+            raise KinlogError(f"reference {ref_spec.name!r} has too few frames for a rate")
+        rate = check_rate(reference[0].rate_hz or 1e9 / float(np.median(np.diff(np.sort(ref_ts)))),
+                          f"reference {ref_spec.name!r}")  # fmt: skip
+        start = int(ref_ts.min()) if len(ref_ts) else 0
+        state = self.calibration_state()
+        rows = []
+        for s, spec in enumerate(self.manifest.kinects):
+            _, table = self.source(spec.name)
+            ts = session_times(spec.name, table.column("timestamp_ns").to_numpy(),
+                               spec.clock_offset_ns)  # fmt: skip
+            torso = torso_centres(table, self.skeleton_of(spec.name).torso, spec.to_global)
+            self.release_pages()
+            rows.append(
+                SensorRows(
+                    spec.name,
+                    np.floor((ts - start) * (rate / 1e9) + 0.5).astype(np.int64),
+                    table.column("body_id").to_numpy(),
+                    torso,
+                    0 if state[spec.name] != "uncalibrated" else s + 1,
                 )
-            self._association = (
-                associate(rows, 1 / rate) if self.calibrated else associate_each(rows)
             )
+        self._association = associate(rows, 1 / rate)
+        self._store_association(key, self._association)
         return self._association
 
     def skeleton_of(self, name: str) -> SkeletonModel:
@@ -233,13 +398,20 @@ class Session:
                 )
             )
         rate = self.source(self.manifest.reference)[0].rate_hz
-        plan = plan_sync(frames, self.reference_index, rate)
+        plan = plan_sync(frames, self.reference_index, rate, self.max_gap_s)
         plan.bodies = association.to_dict()
         return plan
 
     def estimate_offsets(self, body: int | None = None) -> dict[str, OffsetEstimate]:
         """Each non-reference Kinect's clock offset to the reference, from the motion (see
         ``kinlog.session.clock``); the reference keeps its manifest offset. Does not save."""
+        return {n: c[0] for n, c in self.offset_candidates(body, 1).items()}
+
+    def offset_candidates(
+        self, body: int | None = None, count: int = 3
+    ) -> dict[str, list[OffsetEstimate]]:
+        """Per non-reference Kinect, the ``count`` best clock offsets to the reference
+        (``kinlog.session.clock.offset_candidates``), best correlation first."""
         signals = {}
         for spec in self.manifest.kinects:
             _, table = self.source(spec.name)
@@ -252,7 +424,7 @@ class Session:
         reference = self.manifest.source(self.manifest.reference)
         ref_signal = signals.pop(reference.name)
         ref_signal = (ref_signal[0] + reference.clock_offset_ns, ref_signal[1])
-        return {name: estimate_offset(ref_signal, sig) for name, sig in signals.items()}
+        return {n: offset_candidates(ref_signal, sig, count) for n, sig in signals.items()}
 
     def set_offsets(self, offsets: dict[str, int]) -> None:
         """Store clock offsets (ns) in the manifest and save it."""
@@ -265,17 +437,29 @@ class Session:
         self.manifest = manifest
 
     def frames(
-        self, plan: SyncPlan | None = None, chunk: int = CHUNK_FRAMES
+        self,
+        plan: SyncPlan | None = None,
+        chunk: int = CHUNK_FRAMES,
+        first: int = 0,
+        stop_at: int | None = None,
+        calibrated_only: bool = False,
     ) -> Iterator[FrameGroup]:
-        """Frame groups on the grid, in order, in the global frame; chunked reads."""
+        """Frame groups on the grid frames [first, stop_at), in order, in the global frame;
+        chunked reads. ``calibrated_only`` (what `run` fuses): uncalibrated Kinects
+        (`calibration_state`) are never valid, their frame not being the global one."""
         plan = plan or self.plan()
         sensors = self.sensors()
-        for start in range(0, plan.grid.frames, chunk):
-            stop = min(start + chunk, plan.grid.frames)
+        usable = np.array([not calibrated_only or st != "uncalibrated"
+                           for st in self.calibration_state().values()])  # fmt: skip
+        end = plan.grid.frames if stop_at is None else min(stop_at, plan.grid.frames)
+        for start in range(first, end, chunk):
+            stop = min(start + chunk, end)
             gathered = [v.gather(plan.rows[s, start:stop]) for s, v in enumerate(sensors)]
             positions = np.stack([g[0] for g in gathered], axis=1)  # (n, S, J, 3)
             tracking = np.stack([g[1] for g in gathered], axis=1)
-            valid = (plan.rows[:, start:stop] >= 0).T[:, :, None] & (tracking > 0)
+            valid = ((plan.rows[:, start:stop] >= 0) & usable[:, None]).T[:, :, None] & (
+                tracking > 0
+            )
             self.release_pages()
             for i, t_ns in enumerate(plan.grid.times(start, stop).tolist()):
                 yield FrameGroup(t_ns, positions[i], tracking[i], valid[i])
@@ -300,27 +484,13 @@ class Session:
             np.array(axes),
         )
 
-    def floor(self) -> Floor | None:
-        """The floor plane and up direction in the global frame (see ``kinlog.session.floor``),
-        estimated from the Kinects' tracked joints (every sensor, in the global frame, at
-        most ``FLOOR_ROWS`` rows of each); None where no sensor shows head and feet."""
-        positions, tracked = [], []
-        for view in self.sensors():
-            n = view.table.num_rows
-            rows = np.unique(np.linspace(0, n - 1, min(n, FLOOR_ROWS)).astype(np.int64))
-            points, states = view.gather(rows)
-            positions.append(points)
-            tracked.append(states == TRACKED)
-        self.release_pages()
-        if not positions:
-            return None
-        return estimate_floor(np.concatenate(positions), np.concatenate(tracked), self.skeleton)
-
     def method(self, name: str = "default", config: FusionConfig | None = None) -> FusionMethod:
         """Fusion method ``name`` (a METHOD.md name) built for this session: its sensors,
         fused skeleton, reference and geometry. One place, so fuse, record and evaluate
         run the same thing."""
-        geometry = self.geometry() if self.calibrated else None
+        geometry = (
+            self.geometry() if len(self.manifest.kinects) - len(self.uncalibrated) > 1 else None
+        )
         return make_method(
             name,
             config or FusionConfig(),
@@ -349,24 +519,35 @@ class Session:
         track costs O(frames x joints); every other method's memory is one block)."""
         configs = _method_configs(methods, config)
         plan = plan or self.plan()
+        self.warn_if_not_ready()
+        for first, stop in plan.grid.segment_bounds():
+            yield from self._run_segment(configs, plan, chunk, first, stop)
+
+    def _run_segment(
+        self, configs: dict[str, FusionConfig], plan: SyncPlan, chunk: int, first: int,
+        stop: int,
+    ) -> Iterator[SessionBlock]:  # fmt: skip
+        """`run` over one grid segment [first, stop): methods built afresh (a filter does
+        not bridge a gap in the clocks), the smoother's pass over this segment alone."""
         steps = {m: self.method(m, c) for m, c in configs.items()}
         tracks: dict[str, SmoothedTrack] = {}
         for name, step in steps.items():
             if isinstance(step, SmoothingMethod):
-                for group in self.frames(plan, chunk):
+                for group in self.frames(plan, chunk, first, stop, calibrated_only=True):
                     step.step(group)
-                if plan.grid.frames:
+                if stop > first:
                     tracks[name] = step.finish()
                 steps[name] = self.method(name, configs[name])
         groups: list[FrameGroup] = []
-        start = 0
-        for frame, group in enumerate(self.frames(plan, chunk)):
+        start = first
+        usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
+        for frame, group in enumerate(self.frames(plan, chunk, first, stop), start=first):
             groups.append(group)
             if len(groups) == chunk:
-                yield _fused_block(start, groups, steps, tracks)
+                yield _fused_block(start, groups, steps, tracks, first, usable)
                 start, groups = frame + 1, []
         if groups:
-            yield _fused_block(start, groups, steps, tracks)
+            yield _fused_block(start, groups, steps, tracks, first, usable)
 
     def fuse(
         self,
@@ -434,19 +615,30 @@ def _fused_block(
     groups: list[FrameGroup],
     steps: Mapping[str, FusionMethod],
     tracks: Mapping[str, SmoothedTrack],
+    segment_start: int = 0,
+    usable: np.ndarray | None = None,
 ) -> SessionBlock:
+    """One block of `Session.run`: every method stepped over ``groups`` (the ``usable``
+    sensors' observations only; the block keeps every sensor's, as observed); a smoothing
+    method's estimate taken from its track of the segment starting at ``segment_start``."""
     results: dict[str, list[StepResult]] = {}
+    offset = start - segment_start
+    fused = groups
+    if usable is not None and not usable.all():
+        fused = [replace(g, valid=g.valid & usable[:, None]) for g in groups]
     for name, step in steps.items():
-        out = [step.step(group) for group in groups]
+        out = [step.step(group) for group in fused]
         if name in tracks:
-            out = [tracks[name].replace_estimate(start + k, r) for k, r in enumerate(out)]
+            out = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(out)]
         results[name] = out
     return SessionBlock(start, groups, results)
 
 
 def session_summary(session: Session) -> dict[str, object]:
-    """The manifest as ``inspect`` reports it."""
+    """The manifest as ``inspect`` reports it, with each Kinect's calibration state and
+    which source files lie outside the session folder."""
     m = session.manifest
+    state = session.calibration_state()
     return {
         "name": m.name,
         "reference": m.reference,
@@ -458,10 +650,17 @@ def session_summary(session: Session) -> dict[str, object]:
                 "skeleton": s.skeleton,
                 "clock_offset_ns": s.clock_offset_ns,
                 "to_global": s.to_global.tolist(),
+                "transform_source": s.origin,
+                "calibration_state": state.get(s.name, "mocap"),
+                "outside_session": s.external,
                 "joint_map": s.joint_map,
             }
             for s in m.sources
         },
+        "calibration": state,
+        "calibrated": session.calibrated,
+        "floor": m.floor or None,
+        "manifest_version": m.version,
     }
 
 
@@ -507,6 +706,8 @@ def create_session(
     names = [n for n, _, _ in inputs]
     if not kinects:
         raise KinlogError("a session needs at least one --kinect NAME=FILE")
+    for n in names:
+        check_name(n, "session create")
     if len(set(names)) < len(names):
         raise KinlogError(f"source names must be unique, got {', '.join(names)}")
     reference = reference or kinects[0][0]
@@ -521,7 +722,7 @@ def create_session(
         )
     with new_session_directory(target) as staging:
         specs = [
-            _convert_source(staging, n, p, role, extrinsics.get(n, np.eye(4)), orientations.get(n))
+            _convert_source(staging, n, p, role, extrinsics.get(n), orientations.get(n))
             for n, p, role in inputs
         ]
         Manifest(name or target.name, reference, tuple(specs)).save(staging)
@@ -555,10 +756,18 @@ def _convert_source(
     name: str,
     path: Path,
     role: str,
-    to_global: np.ndarray,
+    to_global: np.ndarray | None,
     orientations: Path | None = None,
 ) -> SourceSpec:
+    """Convert one input into ``folder/<name>.arrow`` (with its orientation export, for an
+    Azure CSV); its transform is ``given`` when the calibration file had it, else an
+    identity placeholder."""
+    target = (folder / f"{name}.arrow").resolve()
+    if target.parent != folder.resolve():
+        raise KinlogError(f"source {name!r} would be written outside the session folder")
     with open_reader(path, source=name, orientations=orientations) as reader:
-        write_arrow(folder / f"{name}.arrow", reader.schema, reader.batches(), reader.report)
+        write_arrow(target, reader.schema, reader.batches(), reader.report)
         skeleton = reader.meta.skeleton.name
-    return SourceSpec(name, role, f"{name}.arrow", skeleton, to_global)  # type: ignore[arg-type]
+    return SourceSpec(name, role, f"{name}.arrow", skeleton,  # type: ignore[arg-type]
+                      np.eye(4) if to_global is None else to_global,
+                      transform_source="identity" if to_global is None else "given")  # fmt: skip

@@ -62,7 +62,7 @@ def add_source(
     final = session.directory / f"{name}.arrow"
     moved = False
     try:
-        spec = _convert_source(staging, name, Path(path), role, np.eye(4), orientations)
+        spec = _convert_source(staging, name, Path(path), role, None, orientations)
         _check_fits(session, spec.skeleton, kind, name)
         os.replace(staging / spec.file, final)
         moved = True
