@@ -22,7 +22,7 @@ import tomllib
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -41,6 +41,8 @@ from converters.schema import (
 from converters.skeletons import AZURE_KINECT, KINECT_V2, SkeletonModel, joint_map
 from fusion import (
     METHOD_NAMES,
+    BlockResult,
+    FrameBlock,
     FrameGroup,
     FusionConfig,
     FusionMethod,
@@ -572,6 +574,9 @@ class SessionBlock:
     """The frames' observations, in the global frame."""
     results: Mapping[str, Sequence[StepResult]]
     """Per method name, one result per frame of the block."""
+    arrays: Mapping[str, BlockResult] = field(default_factory=dict)
+    """Per streaming method, the block's results as arrays with a leading frame axis (the
+    kernel's own output; a smoothing method has none, its estimates being replaced)."""
 
     def __len__(self) -> int:
         return len(self.groups)
@@ -586,9 +591,11 @@ class SessionBlock:
         """Grid indices of the block's frames."""
         return range(self.start, self.start + len(self.groups))
 
-    def stacked(self, method: str, field: str) -> np.ndarray:
+    def stacked(self, method: str, name: str) -> np.ndarray:
         """One result field of ``method`` over the block, with a leading frame axis."""
-        return np.stack([getattr(r, field) for r in self.results[method]])
+        if method in self.arrays:
+            return np.asarray(getattr(self.arrays[method], name))
+        return np.stack([getattr(r, name) for r in self.results[method]])
 
 
 def _method_configs(
@@ -618,20 +625,26 @@ def _fused_block(
     segment_start: int = 0,
     usable: np.ndarray | None = None,
 ) -> SessionBlock:
-    """One block of `Session.run`: every method stepped over ``groups`` (the ``usable``
-    sensors' observations only; the block keeps every sensor's, as observed); a smoothing
-    method's estimate taken from its track of the segment starting at ``segment_start``."""
+    """One block of `Session.run`: every method fused over ``groups`` in one compiled call
+    (``run_block``; the ``usable`` sensors' observations only, the block keeping every
+    sensor's, as observed); a smoothing method's estimate taken from its track of the
+    segment starting at ``segment_start``."""
     results: dict[str, list[StepResult]] = {}
+    arrays: dict[str, BlockResult] = {}
     offset = start - segment_start
     fused = groups
     if usable is not None and not usable.all():
         fused = [replace(g, valid=g.valid & usable[:, None]) for g in groups]
+    block = FrameBlock.from_groups(fused)
     for name, step in steps.items():
-        out = [step.step(group) for group in fused]
+        out = step.run_block(block)
+        frames = [out.frame(k) for k in range(out.n_frames)]
         if name in tracks:
-            out = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(out)]
-        results[name] = out
-    return SessionBlock(start, groups, results)
+            frames = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(frames)]
+        else:
+            arrays[name] = out
+        results[name] = frames
+    return SessionBlock(start, groups, results, arrays)
 
 
 def session_summary(session: Session) -> dict[str, object]:
