@@ -187,7 +187,8 @@ class Hierarchy:
         the root or the floor) while its Yposition values stay near zero (median under a
         tenth of it), as iClone writes them."""
         height = float(np.ptp(self.rest_positions()[:, 1]))
-        added, column = set(), 0
+        added: set[int] = set()
+        column = 0
         for joint in self.joints:
             columns = range(column, column + len(joint.channels))
             column += len(joint.channels)

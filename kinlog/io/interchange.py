@@ -333,7 +333,7 @@ def write_c3d(
     if frame is not None:
         c3d.add_parameter("KINLOG", "FRAME", [frame])
     data = np.stack(list(points.values()), axis=1) * 1000.0  # (F, points, 3) mm
-    missing = ~np.isfinite(data).all(axis=2)
+    missing = np.asarray(~np.isfinite(data).all(axis=2))
     xyz1 = np.ones((4, data.shape[1], data.shape[0]))
     xyz1[:3] = np.transpose(np.where(missing[..., None], 0.0, data), (2, 1, 0))
     c3d["data"]["points"] = xyz1

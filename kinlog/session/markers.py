@@ -135,6 +135,7 @@ def apply_weights(weights: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """
     used = weights > 0
     out = np.einsum("fm,nmc->nfc", weights, np.nan_to_num(positions))
-    missing = np.einsum("fm,nm->nf", used, ~np.isfinite(positions).all(axis=2)) > 0
-    out[missing | ~used.any(axis=1)[None, :]] = np.nan
+    missing = np.asarray(np.einsum("fm,nm->nf", used, ~np.isfinite(positions).all(axis=2)) > 0)
+    unmapped = np.asarray(~used.any(axis=1))
+    out[missing | unmapped[None, :]] = np.nan
     return out

@@ -209,15 +209,16 @@ class SyncPlan:
     times_ns: np.ndarray  # (S, frames) int64 the matched frame's session time (0 if none)
     bodies: dict[str, object] = field(default_factory=dict)  # association's summary
 
-    def pairs(self) -> dict[str, dict[str, float | int]]:
+    def pairs(self) -> dict[str, dict[str, float | int | None]]:
         """Per pair of sensors, their matched frames' timestamp difference (b minus a)."""
-        out: dict[str, dict[str, float | int]] = {}
+        out: dict[str, dict[str, float | int | None]] = {}
         for a in range(len(self.sources)):
             for b in range(a + 1, len(self.sources)):
                 both = (self.rows[a] >= 0) & (self.rows[b] >= 0)
                 diff_ms = (self.times_ns[b, both] - self.times_ns[a, both]) / 1e6
                 key = f"{self.sources[a].name}/{self.sources[b].name}"
-                out[key] = {"matched": int(both.sum())} | (
+                matched: dict[str, int | float | None] = {"matched": int(both.sum())}
+                out[key] = matched | (
                     {"median_ms": round(float(np.median(diff_ms)), 4),
                      "min_ms": round(float(diff_ms.min()), 4),
                      "max_ms": round(float(diff_ms.max()), 4)}

@@ -492,7 +492,7 @@ def _spin(t: np.ndarray, tempo: Tempo) -> Drive:
     """Turning in place, one turn in 3 s, arms out to the sides, stepping round."""
     warped = tempo.warp(t)
     step = np.sin(2 * np.pi * 1.2 * warped)
-    rotations = {}
+    rotations: dict[str, np.ndarray] = {}
     for k, side in enumerate(SIDES):
         sign = 1 - 2 * k
         lift = 12 * np.maximum(0, sign * step)
@@ -505,7 +505,7 @@ def _spin(t: np.ndarray, tempo: Tempo) -> Drive:
 def _cross_arms(t: np.ndarray, tempo: Tempo) -> Drive:
     """Crossing the forearms in front of the chest and letting them down, every 5 s."""
     e = _plateau((tempo.warp(t) / 5.0) % 1.0)
-    rotations = {}
+    rotations: dict[str, np.ndarray] = {}
     for k, side in enumerate(SIDES):
         sign = 1 - 2 * k
         rotations |= {f"Shoulder{side}": _arm((42 - 12 * k) * e, np.zeros_like(e), -80 * sign * e),
