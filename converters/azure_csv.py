@@ -8,7 +8,7 @@ same device can be merged by (timestamp, body): the two files do not have the sa
 rows of it with no position row are counted as dropped, and position rows with no orientation
 keep NaN orientations.
 
-Confidence follows DESIGN.md: 0 none -> not tracked, 1 low -> inferred, 2 medium and 3 high
+Confidence follows docs/design.md: 0 none -> not tracked, 1 low -> inferred, 2 medium and 3 high
 -> tracked; the raw level is kept in ``extra.confidence``.
 """
 

@@ -5,7 +5,7 @@ The SDK sample writes one object: ``bone_list``, ``frames``, ``joint_names``,
 frames). Each frame has ``bodies``, ``frame_id``, ``num_bodies``, ``timestamp_usec``; each
 body ``body_id``, ``joint_positions`` (32 x [x, y, z] mm, depth camera frame) and
 ``joint_orientations`` (32 x [w, x, y, z]). The JSON carries no confidence, so every joint
-is tracked (DESIGN.md).
+is tracked (docs/design.md).
 
 A long recording's JSON runs to gigabytes, so it is never parsed whole: the joint names are
 read from the file's tail, then the ``frames`` array is decoded one element at a time.

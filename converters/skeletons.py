@@ -108,7 +108,7 @@ KINECT_V2 = _build(
     _KINECT_V2_JOINTS,
     _KINECT_V2_BONES,
     torso=["ShoulderLeft", "ShoulderRight", "HipLeft", "HipRight"],
-    # METHOD.md: the paper evaluates 16 joints, leaving out the head and the extremities.
+    # docs/method.md: the paper evaluates 16 joints, leaving out the head and the extremities.
     evaluation_excluded=[
         "Head", "HandLeft", "HandRight", "HandTipLeft", "ThumbLeft",
         "HandTipRight", "ThumbRight", "FootLeft", "FootRight",

@@ -1,8 +1,9 @@
 """Evaluation against mocap: ground truth on the fusion grid, errors per method, tables.
 
-DESIGN.md's frame contract: mocap is never on the fusion grid. :class:`MocapTruth` resamples
-it onto the fused timestamps, linearly, after adding its ``clock_offset_ns`` and applying its
-``to_global``; a grid time whose bracketing mocap samples lie more than 50 ms apart, that
+The frame contract (docs/design.md): mocap is never on the fusion grid. :class:`MocapTruth`
+resamples it onto the fused timestamps, linearly, after adding its ``clock_offset_ns`` and
+applying its ``to_global``; a grid time whose bracketing mocap samples lie more than 50 ms
+apart, that
 falls outside the mocap's span, or where either bracketing sample of a joint is missing, has
 no truth for that joint and is not evaluated. Fused joints are made from mocap points by the
 manifest's ``joint_map`` (``kinlog.session.markers``: a point, a weighted mean of markers, or the

@@ -31,7 +31,7 @@ PAPER_METHODS: tuple[str, ...] = (
     "gated",
     "smoothed",
 )
-"""METHOD.md's full list of method names, in its order."""
+"""the method's (docs/method.md) full list of method names, in its order."""
 
 
 
@@ -40,7 +40,7 @@ PAPER_METHODS: tuple[str, ...] = (
 
 def method_names(requested: Sequence[str] | None = None) -> tuple[str, ...]:
     """The methods to evaluate: ``requested`` (comma-separated entries allowed), checked, or
-    every implemented method in METHOD.md's order."""
+    every implemented method in the method's (docs/method.md) order."""
     if not requested:
         order = {m: i for i, m in enumerate(PAPER_METHODS)}
         return tuple(sorted(METHOD_NAMES, key=lambda m: order.get(m, len(order))))

@@ -17,7 +17,7 @@ from kinlog.session.markers import MarkerMapping, apply_weights
 from kinlog.session.sync import SourceFrames, source_frames
 
 MAX_GAP_NS = 50_000_000
-"""Mocap samples further apart than this are a gap: no interpolation across it (DESIGN.md)."""
+"""Mocap samples further apart than this are a gap: no interpolation across it (docs/design.md)."""
 
 
 class Brackets(NamedTuple):

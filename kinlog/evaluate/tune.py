@@ -4,7 +4,7 @@ Every combination of the grid's values is evaluated for every method over every 
 objective is a method's mean 3D error over the evaluation joints (cm), averaged over the
 sessions, each weighing the same (a session without any evaluated joint-frame makes the
 candidate unrankable: it goes last). Each method is tuned on its own and gets its own best
-combination (METHOD.md: "tune each method's q on its own before comparing"). Methods are not
+combination (docs/method.md: "tune each method's q on its own before comparing"). Methods are not
 told which fields they read: one that reads none of the grid's keys scores the same for every
 combination, the ranking shows the tie, and ties go to the earliest combination in grid order.
 

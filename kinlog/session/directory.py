@@ -487,7 +487,7 @@ class Session:
         )
 
     def method(self, name: str = "default", config: FusionConfig | None = None) -> FusionMethod:
-        """Fusion method ``name`` (a METHOD.md name) built for this session: its sensors,
+        """Fusion method ``name`` (a docs/method.md name) built for this session: its sensors,
         fused skeleton, reference and geometry. One place, so fuse, record and evaluate
         run the same thing."""
         geometry = (

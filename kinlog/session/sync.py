@@ -1,8 +1,9 @@
 """Sync: every Kinect's frames on the session clock and the reference's frame grid.
 
-DESIGN.md's frame contract: fusion frames sit on a grid at the reference's nominal rate, so a
-dropped or dead reference removes no frame; each sensor contributes its nearest frame to a
-grid time (within half an interval by construction), and a group's timestamp is the grid time.
+The frame contract (docs/design.md): fusion frames sit on a grid at the reference's nominal
+rate, so a dropped or dead reference removes no frame; each sensor contributes its nearest
+frame to a grid time (within half an interval by construction), and a group's timestamp is
+the grid time.
 
 Everything here works on timestamps and row indices only (8 bytes per frame and sensor), so a
 plan for an hour of five Kinects is a few MB; positions are read later, a chunk at a time.

@@ -1,4 +1,4 @@
-"""fusion knows arrays and nothing else (DESIGN.md): what its modules may import and call."""
+"""fusion knows arrays and nothing else (docs/design.md): what its modules may import and call."""
 
 from __future__ import annotations
 

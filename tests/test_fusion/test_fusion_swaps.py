@@ -1,4 +1,4 @@
-"""Swap correction and the adaptive vote threshold (METHOD.md "Left/right swaps and the vote
+"""Swap correction and the adaptive vote threshold (docs/method.md "Left/right swaps and the vote
 threshold"), on scenes whose expected values are worked out by hand here."""
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def turned_away_scene(n_frames: int, seed: int = 0) -> list:
     """Five sensors on an arc, the body still, facing sensors 0 and 1: sensors 3 and 4 (at 45
     and 90 deg, 112.5 and 157.5 deg off its facing) see its back and report it mirrored. Its
     left wrist, elbow and knee are hidden from sensors 1 and 2 by its turned torso, so among the
-    views of them the mirrored ones outnumber the true one (sensor 0): METHOD.md's case where the
+    views of them the mirrored ones outnumber the true one (sensor 0): the case where the
     paper's vote follows the mirrored group. 1 cm noise."""
     geometry = arc_rig(5)
     truth = pose(YAW)
