@@ -23,7 +23,7 @@ from pathlib import Path
 
 SIMULATE = """
 from kinlog.simulate.motion import builtin_motion
-from kinlog.simulate import simulate_session
+from kinlog.simulate.writer import simulate_session
 simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
 """
 
@@ -37,8 +37,8 @@ def sample():  # peak anonymous memory: VmHWM minus the mapped session files' pa
         anon[0] = max(anon[0], status("RssAnon"))
         time.sleep(0.01)
 threading.Thread(target=sample, daemon=True).start()
-from kinlog.evaluate import mocap_truth
-from kinlog.record import RecordOptions, record_session
+from kinlog.evaluate.truth import mocap_truth
+from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
 session = open_session({path!r})
@@ -54,7 +54,7 @@ summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
                          truth=mocap_truth(session))
 record_s = time.perf_counter() - start
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
-                  "bytes": summary.bytes, "peak_rss_mb": status("VmHWM") / 1024,
+                  "bytes": summary.bytes, "sizes": summary.sizes, "peak_rss_mb": status("VmHWM") / 1024,
                   "peak_anon_mb": anon[0] / 1024}}))
 """
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Annotated
 
@@ -26,6 +27,10 @@ from kinlog.cli.support import (
     split_methods,
 )
 from kinlog.errors import KinlogError
+
+DEFAULT_COMPARED = ("centre", "average")
+"""Methods ``record`` adds to the primary when the session has mocap and no ``--methods``
+is given: the overview's error panel then compares the filter with the simple baselines."""
 
 
 @reports_errors
@@ -66,24 +71,51 @@ def record_command(
         ),
     ] = False,
     port: Annotated[
-        int, typer.Option(help="Port for --spawn and --serve.", min=1, max=65535)
-    ] = 9876,
+        int | None,
+        typer.Option(
+            help="Port for --spawn (default 9876, the viewer's) or --serve (default 9877).",
+            min=1,
+            max=65535,
+        ),
+    ] = None,
+    web: Annotated[
+        bool,
+        typer.Option(
+            "--web",
+            metavar="",
+            help="Then serve the recording in Rerun's web viewer on loopback; prints the URL.",
+        ),
+    ] = False,
+    web_port: Annotated[
+        int, typer.Option(help="HTTP port of the web viewer (--web).", min=1, max=65535)
+    ] = 9090,
+    focus_joint: Annotated[
+        str,
+        typer.Option(
+            help="The joint of the trust panel: each sensor's weight in it over time.",
+        ),
+    ] = "KneeRight",
     preset: PresetAlias = None,
     smooth: SmoothAlias = False,
     json_out: JsonFlag = False,
 ) -> None:
-    """Record a session to a Rerun .rrd: sources, fused skeletons, diagnostics, errors.
+    """Record a session to a Rerun .rrd: sources, fused skeletons, trust, diagnostics, errors.
 
     ``--method`` is the primary method, logged with every diagnostic; ``--methods`` adds
-    methods logged with their skeleton and error."""
+    methods logged with their skeleton and error (default with mocap: centre and average,
+    so the overview compares them)."""
+    from fusion import METHOD_NAMES
     from kinlog.evaluate.truth import mocap_truth
-    from kinlog.record.live import LiveOptions
+    from kinlog.record.live import LiveOptions, serve_web_viewer
     from kinlog.record.recorder import RecordOptions, record_session
     from kinlog.session.directory import open_session
 
+    session = open_session(session_dir)
     primary = chosen_method(method, preset, smooth)
-    chosen = tuple(dict.fromkeys([primary, *split_methods(methods)]))
-    from fusion import METHOD_NAMES
+    extra = split_methods(methods)
+    if methods is None and session.manifest.mocap:
+        extra = list(DEFAULT_COMPARED)
+    chosen = tuple(dict.fromkeys([primary, *extra]))
 
     unknown = [m for m in chosen if m not in METHOD_NAMES]
     if unknown:
@@ -95,9 +127,15 @@ def record_command(
         decimate=decimate,
         body=body,
         all_bodies=all_bodies,
+        focus_joint=focus_joint,
     )
     live = LiveOptions(spawn=spawn, connect=connect, serve=serve, port=port)
-    session = open_session(session_dir)
+    if web and serve:
+        raise KinlogError("--web serves the recording itself; drop --serve")
+    scratch = None
+    if web and output is None:  # the web viewer serves a file: a temporary one
+        scratch = tempfile.TemporaryDirectory(prefix="kinlog-web-")
+        output = Path(scratch.name) / f"{session.manifest.name}.rrd"
     truth = mocap_truth(session) if session.manifest.mocap else None
     summary = record_session(session, output, options, truth=truth, live=live)
     doc = {
@@ -118,15 +156,52 @@ def record_command(
     say(
         f"recorded {summary.frames} frames ({len(summary.entities)} entities, "
         f"{summary.bytes / 1e6:.1f} MB) {where} in {summary.seconds:.1f} s"
-        + (f"; open it with: rerun {summary.path}" if summary.path else "")
+        + (f"; open it with: rerun {summary.path}" if summary.path and not scratch else "")
     )
+    if web and summary.path is not None:
+        serve_web_viewer(summary.path, web_port, port)
+    if scratch is not None:
+        scratch.cleanup()
 
 
 @reports_errors
 def view_command(
     recording: Annotated[Path, typer.Argument(help="A .rrd recording.")],
+    web: Annotated[
+        bool,
+        typer.Option(
+            "--web", metavar="", help="Serve Rerun's web viewer on loopback and print its URL."
+        ),
+    ] = False,
+    web_port: Annotated[
+        int, typer.Option(help="HTTP port of the web viewer (--web).", min=1, max=65535)
+    ] = 9090,
+    port: Annotated[
+        int | None,
+        typer.Option(help="gRPC port the web viewer reads from (--web; default 9877).", min=1),
+    ] = None,
 ) -> None:
-    """Open a recording in the Rerun viewer that ships with rerun-sdk."""
+    """Open a recording in the Rerun viewer that ships with rerun-sdk (or, with --web, in a
+    browser: no display needed)."""
+    from kinlog.record.live import has_display, serve_web_viewer
+
     if not recording.is_file():
         raise KinlogError(f"{recording}: no such recording")
-    raise typer.Exit(subprocess.call([sys.executable, "-m", "rerun", str(recording)]))
+    if web:
+        raise typer.Exit(serve_web_viewer(recording, web_port, port))
+    if not has_display():
+        raise KinlogError(
+            "no display here (DISPLAY and WAYLAND_DISPLAY unset) for the native viewer; "
+            f"use: kinlog view {recording} --web"
+        )
+    done = subprocess.run(
+        [sys.executable, "-m", "rerun", str(recording)], stderr=subprocess.PIPE, text=True
+    )
+    if done.returncode != 0 and any(
+        word in done.stderr.lower() for word in ("winit", "display", "wayland", "x11")
+    ):
+        raise KinlogError(
+            f"the native viewer cannot open a window here; use: kinlog view {recording} --web"
+        )
+    sys.stderr.write(done.stderr)
+    raise typer.Exit(done.returncode)

@@ -44,6 +44,16 @@ def time_indexes(frames: np.ndarray | None, t_ns: np.ndarray, start_ns: int) -> 
     return [time_col] if frames is None else [rr.TimeColumn("frame", sequence=frames), time_col]
 
 
+def hide_labels(rec: rr.RecordingStream, path: str, radius: float | None = None) -> None:
+    """Static style of a skeleton entity: joint names off (they show on hover; 25 labels per
+    skeleton make a knot of text), and a radius for every point when given."""
+    rec.log(
+        path,
+        rr.Points3D.from_fields(show_labels=False, radii=None if radius is None else [radius]),
+        static=True,
+    )
+
+
 def send_skeleton(
     rec: rr.RecordingStream,
     path: str,
@@ -51,15 +61,18 @@ def send_skeleton(
     points: np.ndarray,
     present: np.ndarray,
     class_id: int,
+    radii: np.ndarray | None = None,
 ) -> None:
     """One Points3D row per frame with the present joints only (points (n, J, 3), present
-    (n, J)), keypoint ids and one class, sent as columns."""
+    (n, J)), keypoint ids and one class, sent as columns; ``radii`` (n, J), when given, sizes
+    each point (the recorder shows a sensor joint's weight that way)."""
     lengths = present.sum(axis=1)
     keypoints = np.nonzero(present)[1]
     columns = rr.Points3D.columns(
         positions=points[present],
         keypoint_ids=keypoints,
         class_ids=np.full(len(keypoints), class_id),
+        radii=None if radii is None else radii[present],
     ).partition(lengths)
     # partition() silently drops points when the lengths sum short (DESIGN.md): check it.
     if int(lengths.sum()) != len(keypoints):

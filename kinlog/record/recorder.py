@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import time
+import uuid
 import warnings
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 import rerun.chunk as rrc
 import tomli_w
 
@@ -20,8 +21,16 @@ from converters.schema import kinlog_version, positions_array, tracking_array
 from converters.skeletons import SkeletonModel
 from fusion import FrameGroup, FusionConfig, StepResult
 from kinlog.errors import KinlogError
-from kinlog.record.layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
-from kinlog.record.live import LiveOptions, serve_until_interrupted
+from kinlog.record import blueprint as style
+from kinlog.record.blueprint import Scene, blueprint
+from kinlog.record.layout import (
+    hide_labels,
+    send_skeleton,
+    skeleton_class,
+    time_indexes,
+    view_coordinates,
+)
+from kinlog.record.live import FLUSH_TIMEOUT_S, LiveOptions, serve_until_interrupted
 from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
 from kinlog.session.sync import SyncPlan
@@ -33,31 +42,31 @@ CHUNK_FRAMES = 512
 MOCAP_CHUNK_ROWS = 4096
 
 
-PER_SENSOR = ("d2", "likelihood", "vote", "likelihood_noise", "noise", "theta")
+PER_SENSOR = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
+"""Per-sensor quantities, one entity per quantity and sensor with a series per joint.
+``likelihood`` (exp(-d2/2)) and ``likelihood_noise`` (r0 / max(likelihood, l_min)) follow
+from d2 and are no longer logged (the Parquet diagnostics keep them)."""
 
+NOISE_SD_CAP_CM = 30.0
+"""Display cap of the logged noise sd, cm: ten times the base sd (r0 = (3 cm)^2), i.e. a
+weight at most 1 % of a well-tracked observation's. Above it the value is logged as the cap
+and flagged in ``fusion/capped/<sensor>``; the l_min sentinel (30 m) would otherwise flatten
+every meaningful value to zero on the linear axis (Rerun 0.41 has no log axis)."""
+
+DEFAULT_FOCUS_JOINT = "KneeRight"
+"""The trust panel's joint unless ``--focus-joint`` says otherwise (a knee: often occluded,
+so the sensors disagree and the weights move)."""
+
+EYE_BEHIND_M, EYE_HEIGHT_M = 1.5, 3.0
+"""Where the 3D view's camera starts: this far behind the reference camera (seen from the
+subject) and this high above the floor, looking at the subject's hips: the subject in the
+middle, every camera in sight and the reference's frustum out of the way."""
 
 # Kinect v2 depth camera: 512 x 424 pixels, focal length ~365 px (the nominal intrinsics).
 DEPTH_RESOLUTION = (512, 424)
 
 
 DEPTH_FOCAL_PX = 365.0
-
-
-PALETTE = [
-    (230, 25, 75),
-    (60, 180, 75),
-    (255, 225, 25),
-    (0, 130, 200),
-    (245, 130, 48),
-    (145, 30, 180),
-    (70, 240, 240),
-    (240, 50, 230),
-    (210, 245, 60),
-    (250, 190, 212),
-]
-
-
-FUSED_COLOR, MOCAP_COLOR, METHOD_COLOR = (255, 255, 255), (128, 128, 128), (100, 100, 160)
 
 
 # A truth provider: grid times (ns) -> true joint positions (n, J, 3) in the global frame,
@@ -75,6 +84,7 @@ class RecordOptions:
     decimate: int = 1  # log every Nth grid frame (fusion still runs on every frame)
     body: int | None = None
     all_bodies: bool = False  # also every other fused body, under world/*/body_<id>/
+    focus_joint: str = DEFAULT_FOCUS_JOINT  # the trust panel's joint
 
 
 @dataclass
@@ -88,6 +98,8 @@ class RecordSummary:
     bytes: int
     entities: list[str]
     sizes: dict[str, int]  # uncompressed bytes per entity family (see size_report)
+    recording_id: str = ""
+    recording_name: str = ""
 
 
 @dataclass
@@ -121,43 +133,104 @@ class Recorder:
         self.skeleton = session.skeleton
         self.sensors = [s.name for s in session.manifest.kinects]
         self.entities: set[str] = set()
+        self.focus = focus_index(self.skeleton, options.focus_joint)
+        self.focus_name = self.skeleton.joints[self.focus]
+        self.mirror = mirror_permutation(self.skeleton)
 
     # -- static setup, logged once -------------------------------------------------------
     def log_static(self) -> None:
-        """Coordinates, annotation context, sensor poses, series names, properties."""
+        """Coordinates, annotation context, sensor poses, series styles, properties."""
         reference = self.session.source(self.session.manifest.reference)[0]
         self.rec.log("world", view_coordinates(reference.coordinates), static=True)
         self.rec.log("world", rr.AnnotationContext(self._classes()), static=True)
         for s, spec in enumerate(self.session.manifest.kinects):
-            self._log_camera(spec.name, spec.to_global, PALETTE[s % len(PALETTE)])
-        joints = list(self.skeleton.joints)
-        names = (
-            {
-                f"fusion/{q}/{sensor}": joints
-                for q in (*PER_SENSOR, "tracking_state")
-                for sensor in self.sensors
-            }
-            if self.options.diagnostics
-            else {}
-        )
-        if self.options.diagnostics:
-            names |= {f"fusion/{q}": joints for q in ("fast", "fused_noise", "innovation")}
-            names |= {f"fusion/swapped/{sensor}": ["swapped"] for sensor in self.sensors}
+            self._log_camera(spec.name, spec.to_global, style.sensor_color(s))
+            hide_labels(self.rec, f"world/{spec.name}/skeleton")
+        hide_labels(self.rec, "world/fused/skeleton", style.FUSED_RADIUS)
+        for method in self.options.methods[1:]:
+            hide_labels(self.rec, f"world/methods/{method}/skeleton", style.METHOD_RADIUS)
+        if self.session.manifest.mocap:
+            hide_labels(self.rec, "world/mocap/skeleton", style.MOCAP_RADIUS)
         if self.truth is not None:
-            names |= {f"error/{m}": [*joints, "mean"] for m in self.options.methods}
-        for path, series in names.items():
-            self.rec.log(path, rr.SeriesLines(names=series), static=True)
+            hide_labels(self.rec, "world/truth/skeleton", style.TRUTH_RADIUS)
+        for path, series in self._series_styles().items():
+            self.rec.log(path, series, static=True)
         self._log_properties()
+
+    def _series_styles(self) -> dict[str, rr.SeriesLines | rr.SeriesPoints]:
+        """Static series names and colours: each named by whose value it is (sensor, joint,
+        method), per-sensor series in the sensor's 3D colour; discrete quantities as points."""
+        joints = list(self.skeleton.joints)
+        styles: dict[str, rr.SeriesLines | rr.SeriesPoints] = {}
+        if self.options.diagnostics:
+            points = {"vote", "tracking_state"}
+            units = {"weight": "", "noise": " (cm)", "theta": " (cm)", "d2": ""}
+            for s, sensor in enumerate(self.sensors):
+                color = style.sensor_color(s)
+                for q in PER_SENSOR:
+                    names = [f"{sensor} {j} {q}{units.get(q, '')}" for j in joints]
+                    styles[f"fusion/{q}/{sensor}"] = (
+                        _points(names, [color] * len(joints))
+                        if q in points
+                        else rr.SeriesLines(names=names, colors=[color] * len(joints))
+                    )
+                for flag in ("capped", "discontinuous"):
+                    styles[f"fusion/{flag}/{sensor}"] = _points(
+                        [f"{sensor} {j} {flag}" for j in joints], [color] * len(joints)
+                    )
+                styles[f"fusion/swapped/{sensor}"] = _points([f"{sensor} swapped"], [color])
+            colors = [style.sensor_color(s) for s in range(len(self.sensors))]
+            for flag in ("capped", "discontinuous"):
+                styles[f"fusion/{flag}_share"] = rr.SeriesLines(
+                    names=[f"{sensor}: share of joints {flag}" for sensor in self.sensors],
+                    colors=colors,
+                )
+            styles["fusion/fast"] = _points([f"{j} fast" for j in joints], None)
+            styles["fusion/fused_noise"] = rr.SeriesLines(
+                names=[f"fused {j} noise sd (cm)" for j in joints]
+            )
+            styles["fusion/innovation"] = rr.SeriesLines(
+                names=[f"fused {j} innovation (cm)" for j in joints]
+            )
+            focus = f"focus/{self.focus_name}"
+            what = {"weight": "weight", "noise": "noise sd (cm)", "d2": "d2", "vote": "vote"}
+            for q, label in what.items():
+                names = [f"{sensor} {self.focus_name} {label}" for sensor in self.sensors]
+                styles[f"{focus}/{q}"] = (
+                    _points(names, colors, size=3.0)
+                    if q == "vote"
+                    else rr.SeriesLines(names=names, colors=colors, widths=[2.0] * len(colors))
+                )
+        if self.truth is not None:
+            for m, method in enumerate(self.options.methods):
+                styles[f"error/{method}/mean"] = rr.SeriesLines(
+                    names=[f"{method}: mean error, {len(self.skeleton.evaluation)} joints (cm)"],
+                    colors=[style.method_color(m)],
+                    widths=[2.0],
+                )
+                styles[f"error/{method}/joints"] = rr.SeriesLines(
+                    names=[f"{method} {j} error (cm)" for j in joints],
+                    colors=[style.method_color(m)] * len(joints),
+                    visible_series=[j == self.focus for j in range(len(joints))],
+                )
+        return styles
 
     def _classes(self) -> list[rr.ClassDescription]:
         classes = [
-            skeleton_class(s + 1, name, PALETTE[s % len(PALETTE)], self.skeleton)
+            skeleton_class(s + 1, name, style.sensor_color(s), self.skeleton)
             for s, name in enumerate(self.sensors)
         ]
-        classes.append(skeleton_class(100, "fused", FUSED_COLOR, self.skeleton))
-        classes.append(skeleton_class(101, "other methods", METHOD_COLOR, self.skeleton))
+        classes.append(skeleton_class(100, "fused", style.FUSED_COLOR, self.skeleton))
+        classes.append(
+            skeleton_class(101, "other methods", style.OTHER_METHOD_COLOR, self.skeleton)
+        )
+        classes.append(
+            skeleton_class(199, "truth (mocap on the grid)", style.TRUTH_COLOR, self.skeleton)
+        )
         for m, spec in enumerate(self.session.manifest.mocap):
-            classes.append(skeleton_class(200 + m, spec.name, MOCAP_COLOR, self._mocap_model(spec)))
+            classes.append(
+                skeleton_class(200 + m, spec.name, style.MOCAP_COLOR, self._mocap_model(spec))
+            )
         return classes
 
     def _mocap_model(self, spec: SourceSpec) -> SkeletonModel:
@@ -179,7 +252,7 @@ class Recorder:
                 width=width,
                 height=height,
                 camera_xyz=view_coordinates(self.session.source(name)[0].coordinates),
-                image_plane_distance=0.3,
+                image_plane_distance=0.2,
                 color=color,
             ),
             static=True,
@@ -188,7 +261,6 @@ class Recorder:
     def _log_properties(self) -> None:
         """Session, sources, calibration, fusion config and kinlog version, in the file."""
         manifest = self.session.manifest
-        self.rec.send_recording_name(f"kinlog: {manifest.name}")
         self.rec.send_property(
             "session",
             rr.AnyValues(
@@ -198,6 +270,8 @@ class Recorder:
                 sources=[s.name for s in manifest.sources],
                 skeleton=self.skeleton.name,
                 methods=list(self.options.methods),
+                focus_joint=self.focus_name,
+                noise_sd_cap_cm=NOISE_SD_CAP_CM,
             ),
         )
         self.rec.send_property(
@@ -255,17 +329,13 @@ class Recorder:
         positions = np.stack([g.positions for _, g, _ in buffer])
         observed = np.stack([g.valid for _, g, _ in buffer]) & np.isfinite(positions).all(-1)
         for s, sensor in enumerate(self.sensors):
-            self._send_skeleton(
-                f"world/{sensor}/body_{body}/skeleton",
-                index,
-                positions[:, s],
-                observed[:, s],
-                s + 1,
-            )
+            path = f"world/{sensor}/body_{body}/skeleton"
+            hide_labels(self.rec, path)
+            self._send_skeleton(path, index, positions[:, s], observed[:, s], s + 1)
         estimate = np.stack([r.position for _, _, r in buffer])
-        self._send_skeleton(
-            f"world/fused/body_{body}/skeleton", index, estimate, np.isfinite(estimate).all(-1), 100
-        )
+        path = f"world/fused/body_{body}/skeleton"
+        hide_labels(self.rec, path, style.FUSED_RADIUS)
+        self._send_skeleton(path, index, estimate, np.isfinite(estimate).all(-1), 100)
 
     def _indexes(self, frames: np.ndarray | None, t_ns: np.ndarray) -> list[rr.TimeColumn]:
         return time_indexes(frames, t_ns, self.plan.grid.anchor_ns)
@@ -273,6 +343,9 @@ class Recorder:
     def _send(self, path: str, indexes: list[rr.TimeColumn], columns: object) -> None:
         self.rec.send_columns(path, indexes=indexes, columns=columns)  # type: ignore[arg-type]
         self.entities.add(path)
+
+    def _scalars(self, path: str, index: list[rr.TimeColumn], values: np.ndarray) -> None:
+        self._send(path, index, rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
     def _flush(self, chunk: _Chunk) -> int:
         if not chunk.frames:
@@ -282,11 +355,23 @@ class Recorder:
         index = self._indexes(frames, t_ns)
         positions = np.stack([g.positions for g in chunk.groups])  # (n, S, J, 3)
         observed = np.stack([g.valid for g in chunk.groups]) & np.isfinite(positions).all(-1)
+        primary = self.options.methods[0]
+        results = chunk.results[primary]
+        noise = np.stack([r.noise for r in results]).astype(np.float64)  # (n, S, J)
+        weights = observation_weights(noise)
+        swapped = np.stack([r.swapped for r in results]).astype(bool)  # (n, S)
+        # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
+        by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
+        radii = style.weight_radius(by_point)
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
-                f"world/{sensor}/skeleton", index, positions[:, s], observed[:, s], s + 1
+                f"world/{sensor}/skeleton",
+                index,
+                positions[:, s],
+                observed[:, s],
+                s + 1,
+                radii[:, s],
             )
-        primary = self.options.methods[0]
         for method in self.options.methods:
             estimate = np.stack([r.position for r in chunk.results[method]])
             path = (
@@ -300,7 +385,7 @@ class Recorder:
                 100 if method == primary else 101,
             )
         if self.options.diagnostics:
-            self._send_diagnostics(index, chunk.results[primary], chunk.groups)
+            self._send_diagnostics(frames, t_ns, results, chunk.groups, noise, weights)
         if self.truth is not None:
             self._send_errors(index, t_ns, chunk.results)
         return len(frames)
@@ -312,41 +397,69 @@ class Recorder:
         points: np.ndarray,
         present: np.ndarray,
         class_id: int,
+        radii: np.ndarray | None = None,
     ) -> None:
-        send_skeleton(self.rec, path, index, points, present, class_id)
+        send_skeleton(self.rec, path, index, points, present, class_id, radii)
         self.entities.add(path)
 
     def _send_diagnostics(
-        self, index: list[rr.TimeColumn], results: list[StepResult], groups: list[FrameGroup]
+        self,
+        frames: np.ndarray,
+        t_ns: np.ndarray,
+        results: list[StepResult],
+        groups: list[FrameGroup],
+        noise: np.ndarray,
+        weights: np.ndarray,
     ) -> None:
-        for quantity in PER_SENSOR:
-            values = np.stack([getattr(r, quantity) for r in results]).astype(np.float64)
-            for s, sensor in enumerate(self.sensors):
-                self._send(
-                    f"fusion/{quantity}/{sensor}", index, rr.Scalars.columns(scalars=values[:, s])
-                )
-        tracking = np.stack([g.tracking_state for g in groups]).astype(np.float64)
+        index = self._indexes(frames, t_ns)
+        sd_cm, capped = noise_sd_cm(noise)
+        vote = np.stack([r.vote for r in results]).astype(np.float64)
+        fast = np.stack([r.fast for r in results]).astype(bool)  # (n, J)
+        discontinuous = discontinuous_observations(vote, fast, noise)
+        per_sensor = {
+            "weight": weights,
+            "noise": sd_cm,
+            "d2": np.stack([r.d2 for r in results]),
+            "vote": vote,
+            "theta": 100 * np.stack([r.theta for r in results]),
+            "tracking_state": np.stack([g.tracking_state for g in groups]),
+        }
         swapped = np.stack([r.swapped for r in results]).astype(np.float64)  # (n, S)
         for s, sensor in enumerate(self.sensors):
-            self._send(
-                f"fusion/tracking_state/{sensor}", index, rr.Scalars.columns(scalars=tracking[:, s])
-            )
-            self._send(
-                f"fusion/swapped/{sensor}", index, rr.Scalars.columns(scalars=swapped[:, s : s + 1])
-            )
+            for quantity, values in per_sensor.items():
+                self._scalars(f"fusion/{quantity}/{sensor}", index, values[:, s])
+            self._scalars(f"fusion/swapped/{sensor}", index, swapped[:, s : s + 1])
+            for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
+                rows = np.flatnonzero(mask[:, s].any(axis=1))  # sparse: frames with a flag
+                if len(rows):
+                    values = np.where(mask[rows, s], 1.0, np.nan)
+                    self._scalars(
+                        f"fusion/{flag}/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
+                    )
+        seen = np.isfinite(noise)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
+                share = mask.sum(axis=2) / seen.sum(axis=2)  # NaN: the sensor saw nothing
+                self._scalars(f"fusion/{flag}_share", index, share)
+        fused_noise = np.stack([r.fused_noise for r in results]).astype(np.float64)
         per_joint = {
-            "fast": np.stack([r.fast for r in results]).astype(np.float64),
-            "fused_noise": np.stack([r.fused_noise for r in results]),
-            "innovation": np.linalg.norm(np.stack([r.innovation for r in results]), axis=-1),
+            "fast": fast,
+            "fused_noise": 100 * np.sqrt(fused_noise),
+            "innovation": 100 * np.linalg.norm(np.stack([r.innovation for r in results]), axis=-1),
         }
         for quantity, values in per_joint.items():
-            self._send(f"fusion/{quantity}", index, rr.Scalars.columns(scalars=values))
+            self._scalars(f"fusion/{quantity}", index, values)
+        focus = f"focus/{self.focus_name}"
+        for quantity in ("weight", "noise", "d2", "vote"):
+            self._scalars(f"{focus}/{quantity}", index, per_sensor[quantity][:, :, self.focus])
 
     def _send_errors(
         self, index: list[rr.TimeColumn], t_ns: np.ndarray, results: dict[str, list[StepResult]]
     ) -> None:
         assert self.truth is not None
         truth = self.truth(t_ns)
+        present = np.isfinite(truth).all(-1)
+        self._send_skeleton("world/truth/skeleton", index, truth, present, 199)
         evaluation = list(self.skeleton.evaluation)
         for method, res in results.items():
             estimate = np.stack([r.position for r in res])
@@ -354,14 +467,12 @@ class Recorder:
             with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(error_cm[:, evaluation], axis=1)
-            self._send(
-                f"error/{method}",
-                index,
-                rr.Scalars.columns(scalars=np.column_stack([error_cm, mean])),
-            )
+            self._scalars(f"error/{method}/joints", index, error_cm)
+            self._scalars(f"error/{method}/mean", index, mean[:, None])
 
     def _log_mocap(self) -> None:
-        """Each mocap source at its own rate, on ``time`` only, in the global frame."""
+        """Each mocap source at its own rate, on ``time`` only, in the global frame (the
+        truth on the grid, on both timelines, is ``world/truth/skeleton``)."""
         for m, spec in enumerate(self.session.manifest.mocap):
             _, table = self.session.source(spec.name)
             rot, shift = spec.to_global[:3, :3], spec.to_global[:3, 3]
@@ -376,29 +487,69 @@ class Recorder:
                 self.session.release_pages()
 
 
-def blueprint(sensors: list[str], has_errors: bool, diagnostics: bool) -> rrb.Blueprint:
-    """The default layout: 3D world; a tab per diagnostic quantity; a tab per sensor."""
-    tabs: list[rrb.View | rrb.Container] = [rrb.Spatial3DView(origin="world", name="3D")]
-    if has_errors:
-        tabs.append(rrb.TimeSeriesView(origin="error", name="error vs mocap (cm)"))
-    if diagnostics:
-        quantities = (*PER_SENSOR, "tracking_state", "swapped")
-        tabs += [rrb.TimeSeriesView(origin=f"fusion/{q}", name=q) for q in quantities]
-        tabs += [
-            rrb.TimeSeriesView(origin=f"fusion/{q}", name=q)
-            for q in ("fast", "fused_noise", "innovation")
-        ]
-        tabs += [
-            rrb.Vertical(
-                *(
-                    rrb.TimeSeriesView(origin=f"fusion/{q}/{sensor}", name=q)
-                    for q in ("likelihood", "vote", "noise")
-                ),
-                name=sensor,
-            )
-            for sensor in sensors
-        ]
-    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+def _points(
+    names: list[str], colors: list[tuple[int, int, int]] | None, size: float = 2.0
+) -> rr.SeriesPoints:
+    """A discrete quantity's series style: points (lines between 0 and 1 are barcodes)."""
+    return rr.SeriesPoints(
+        names=names,
+        colors=colors,
+        markers=["circle"] * len(names),
+        marker_sizes=[size] * len(names),
+    )
+
+
+def focus_index(skeleton: SkeletonModel, name: str) -> int:
+    """The focus joint's index (the model's aliases accepted), or a one-line error."""
+    try:
+        return skeleton.index(name)
+    except KeyError:
+        if name == DEFAULT_FOCUS_JOINT:  # another skeleton: its right knee by any spelling
+            for j, joint in enumerate(skeleton.joints):
+                if joint.replace("_", "").lower() == "kneeright":
+                    return j
+            return 0
+        raise KinlogError(
+            f"no joint {name!r} in skeleton {skeleton.name!r}; known: {', '.join(skeleton.joints)}"
+        ) from None
+
+
+def mirror_permutation(skeleton: SkeletonModel) -> np.ndarray:
+    """(J,) the joint each joint becomes under swap correction (left <-> right)."""
+    perm = np.arange(skeleton.n_joints)
+    for left, right in skeleton.left_right:
+        perm[left], perm[right] = right, left
+    return perm
+
+
+def observation_weights(noise: np.ndarray) -> np.ndarray:
+    """(..., S, J) each observation's share of its fused joint's information: its inverse
+    noise over the sum over sensors (inverse-variance fusion weighs exactly so), summing to 1
+    over the sensors that observed the joint; NaN where a sensor did not observe it (or no
+    sensor did). Methods without a noise model (NaN noise everywhere) get NaN."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        information = np.where(np.isfinite(noise) & (noise > 0), 1.0 / noise, 0.0)
+        total = information.sum(axis=-2, keepdims=True)
+        weights = information / total
+    weights[~np.isfinite(noise)] = np.nan
+    return np.where(total > 0, weights, np.nan)
+
+
+def noise_sd_cm(noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The noise as a standard deviation in cm, capped at `NOISE_SD_CAP_CM`, and the mask of
+    the capped observations (NaN stays NaN and is never capped)."""
+    with np.errstate(invalid="ignore"):
+        sd = 100 * np.sqrt(noise)
+        capped = sd > NOISE_SD_CAP_CM
+    return np.where(capped, NOISE_SD_CAP_CM, sd), capped
+
+
+def discontinuous_observations(vote: np.ndarray, fast: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """(n, S, J) observations Algorithm I step 3 ruled discontinuous: the vote disagrees with
+    the joint's class (moved in a slow joint, still in a fast one), so the observation took
+    the joint's largest noise. Only cast votes count (+1 or -1)."""
+    cast = (vote != 0) & np.isfinite(noise)
+    return cast & ((vote > 0) != fast[:, None, :])
 
 
 def size_report(path: Path) -> dict[str, int]:
@@ -412,6 +563,47 @@ def size_report(path: Path) -> dict[str, int]:
     return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
 
 
+def recording_name(session: str, method: str, when: datetime | None = None) -> str:
+    """The name the viewer lists a recording under: session, primary method, UTC time."""
+    when = when or datetime.now(UTC)
+    return f"{session} · {method} · {when:%Y-%m-%d %H:%M:%S} UTC"
+
+
+def scene_of(session: Session, options: RecordOptions, has_truth: bool) -> Scene:
+    """What the blueprint needs: sensors, methods, focus joint and the floor (the estimate
+    of `Session.floor`, or without one a plane 1 m below the reference camera, normal to its
+    own up axis), with a camera that looks at the subject from behind the reference."""
+    skeleton = session.skeleton
+    focus = skeleton.joints[focus_index(skeleton, options.focus_joint)]
+    floor = session.floor()
+    if floor is not None:
+        up, origin = np.asarray(floor.up, float), np.asarray(floor.origin, float)
+    else:
+        reference = session.source(session.manifest.reference)[0]
+        up = style.camera_up(reference.coordinates)
+        origin = -1.0 * up
+    up = up / np.linalg.norm(up)
+    # the reference camera sits at the global origin; look from behind and above it
+    forward = origin - (origin @ up) * up
+    if np.linalg.norm(forward) < 1e-6:
+        forward = np.array([0.0, 0.0, 1.0]) - up[2] * up
+    forward = forward / np.linalg.norm(forward)
+    # behind the reference camera (at the global origin) and above it, looking down
+    behind = float(np.linalg.norm(origin - (origin @ up) * up)) + EYE_BEHIND_M
+    eye = origin - behind * forward + EYE_HEIGHT_M * up
+    target = origin + 0.8 * up
+    return Scene(
+        sensors=[s.name for s in session.manifest.kinects],
+        methods=list(options.methods),
+        focus=focus,
+        has_truth=has_truth,
+        diagnostics=options.diagnostics,
+        floor_up=up,
+        floor_origin=origin,
+        eye=(eye, target),
+    )
+
+
 def record_session(
     session: Session,
     output: Path | None,
@@ -420,26 +612,30 @@ def record_session(
     live: LiveOptions | None = None,
 ) -> RecordSummary:
     """Record ``session`` into ``output`` (.rrd, written to a temporary file then renamed)
-    and/or the live sinks of ``live``; with ``live.serve`` it returns after Ctrl-C."""
+    and/or the live sinks of ``live``; with ``live.serve`` it returns after Ctrl-C.
+
+    Every call is its own recording (a fresh UUID as recording id), so two recordings of one
+    session open side by side instead of merging."""
     if options.decimate < 1:
         raise KinlogError(f"--decimate must be at least 1, got {options.decimate}")
     live = live or LiveOptions()
     output = None if output is None else Path(output)
     if output is None and not live.any:
         raise KinlogError("nowhere to record to: give -o FILE.rrd, --spawn, --connect or --serve")
+    live.check()
     start = time.perf_counter()
     plan = session.plan(options.body)
-    rec = rr.RecordingStream(
-        "kinlog", recording_id=f"kinlog-{session.manifest.name}", send_properties=True
-    )
-    sensors = [s.name for s in session.manifest.kinects]
+    scene = scene_of(session, options, truth is not None)
+    recording_id = str(uuid.uuid4())
+    name = recording_name(session.manifest.name, options.methods[0])
+    rec = rr.RecordingStream("kinlog", recording_id=recording_id, send_properties=True)
     with ExitStack() as stack:
         tmp = None if output is None else stack.enter_context(atomic_path(output))
         try:
+            live.start(rec)
             sinks = ([rr.FileSink(tmp)] if tmp is not None else []) + live.sinks()
-            rec.set_sinks(
-                *sinks, default_blueprint=blueprint(sensors, truth is not None, options.diagnostics)
-            )
+            rec.set_sinks(*sinks, default_blueprint=blueprint(scene, NOISE_SD_CAP_CM))
+            rec.send_recording_name(name)
             recorder = Recorder(session, plan, options, truth, rec)
             recorder.log_static()
             logged = recorder.run()
@@ -447,10 +643,15 @@ def record_session(
                 for body in plan.bodies.get("bodies", {}):
                     if body != plan.bodies.get("main"):
                         recorder.run_other_body(int(body))
-            rec.flush()
+            try:
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except Exception as err:  # a viewer that stopped reading
+                raise KinlogError(
+                    f"the recording was not delivered within {FLUSH_TIMEOUT_S:g} s: {err}"
+                ) from None
             seconds = time.perf_counter() - start
             if live.serve:
-                serve_until_interrupted(live.port)
+                serve_until_interrupted(live.serve_port)
         finally:
             rec.disconnect()  # closes the file (and writes its footer) before the rename
     return RecordSummary(
@@ -461,4 +662,6 @@ def record_session(
         0 if output is None else output.stat().st_size,
         sorted(recorder.entities),
         {} if output is None else size_report(output),
+        recording_id,
+        name,
     )
