@@ -54,8 +54,8 @@ summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
                          truth=mocap_truth(session))
 record_s = time.perf_counter() - start
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
-                  "bytes": summary.bytes, "sizes": summary.sizes, "peak_rss_mb": status("VmHWM") / 1024,
-                  "peak_anon_mb": anon[0] / 1024}}))
+                  "bytes": summary.bytes, "sizes": summary.sizes,
+                  "peak_rss_mb": status("VmHWM") / 1024, "peak_anon_mb": anon[0] / 1024}}))
 """
 
 

@@ -24,6 +24,29 @@ from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
 IMPORTER = shutil.which("rerun-importer-kinlog")
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "RERUN_ANALYTICS": "false", "PYTHONPATH": str(ROOT)}
+"""Child processes run this tree's kinlog (the editable install may point elsewhere)."""
+
+
+def kinlog(*args: str, timeout: float = 120, env: dict[str, str] | None = None):
+    """Run ``python -m kinlog.cli ARGS`` of this tree to completion, with a bound."""
+    return subprocess.run(
+        [sys.executable, "-m", "kinlog.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env or ENV,
+        cwd=ROOT,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def one_error_line(stderr: str) -> str:
+    """The failure contract: stderr is exactly one ``kinlog: error:`` line."""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("kinlog: error: "), stderr
+    return lines[0]
 
 
 @pytest.mark.skipif(
@@ -85,7 +108,7 @@ def test_serve_reaches_a_late_client(session_dir: Path, tmp_path: Path) -> None:
     """record --serve on loopback; a headless client (rerun --save) joins after the recording
     is done and still receives every frame, because the server buffers."""
     port = _free_port()
-    env = {**os.environ, "RERUN_ANALYTICS": "false"}
+    env = ENV
     server = subprocess.Popen(
         [
             sys.executable,
@@ -100,6 +123,7 @@ def test_serve_reaches_a_late_client(session_dir: Path, tmp_path: Path) -> None:
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        cwd=ROOT,
     )
     try:
         line = ""
@@ -150,7 +174,7 @@ def test_connect_streams_to_a_running_viewer_server(session_dir: Path, tmp_path:
     """record --connect sends to a running server (here a headless 'rerun --save' listening
     on loopback), which receives every frame."""
     port = _free_port()
-    env = {**os.environ, "RERUN_ANALYTICS": "false"}
+    env = ENV
     saved = tmp_path / "received.rrd"
     server = subprocess.Popen(
         ["rerun", "--save", str(saved), "--port", str(port)],
@@ -161,16 +185,81 @@ def test_connect_streams_to_a_running_viewer_server(session_dir: Path, tmp_path:
     try:
         time.sleep(3)  # let it bind
         url = f"rerun+http://127.0.0.1:{port}/proxy"
-        done = subprocess.run(
-            [sys.executable, "-m", "kinlog.cli", "record", str(session_dir), "--connect", url],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=120,
-            check=False,
-        )
+        done = kinlog("record", str(session_dir), "--connect", url)
         assert done.returncode == 0, done.stderr
         assert fused_frames_received(saved, 60, time.monotonic() + 30) == list(range(60))
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(timeout=20)
+
+
+def test_spawn_starts_a_viewer_and_streams_to_it(session_dir: Path, tmp_path: Path) -> None:
+    """record --spawn starts the viewer (here a stand-in: rerun --save under the arguments
+    rr.spawn passes, named by KINLOG_VIEWER) before logging, and the viewer gets every
+    frame; the command returns instead of hanging."""
+    saved, pidfile = tmp_path / "spawned.rrd", tmp_path / "viewer.pid"
+    standin = tmp_path / "viewer.sh"
+    quiet = ">/dev/null 2>&1"  # a detached viewer keeping our pipes would hold run() open
+    standin.write_text(f'#!/bin/sh\necho $$ > {pidfile}\nexec rerun --save {saved} "$@" {quiet}\n')
+    standin.chmod(0o755)
+    port = _free_port()
+    try:
+        done = kinlog("record", str(session_dir), "--spawn", "--port", str(port),
+                      env={**ENV, "KINLOG_VIEWER": str(standin)}, timeout=90)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert pidfile.exists(), "the viewer was never started"
+        assert fused_frames_received(saved, 60, time.monotonic() + 30) == list(range(60))
+    finally:
+        if pidfile.exists():
+            os.kill(int(pidfile.read_text()), signal.SIGINT)
+
+
+def test_connect_to_nothing_fails_fast_in_one_line(session_dir: Path) -> None:
+    port = _free_port()  # nothing listens there
+    start = time.monotonic()
+    done = kinlog("record", str(session_dir), "--connect",
+                  f"rerun+http://127.0.0.1:{port}/proxy", timeout=30)  # fmt: skip
+    assert time.monotonic() - start < 15
+    assert done.returncode == 1
+    assert f"127.0.0.1:{port}" in one_error_line(done.stderr)
+
+
+def test_serve_on_a_taken_port_names_it_in_one_line(session_dir: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = kinlog("record", str(session_dir), "--serve", "--port", str(port), timeout=30)
+    assert done.returncode == 1
+    assert f"port {port}" in one_error_line(done.stderr)
+
+
+def test_view_without_a_display_points_to_web(session_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "v.rrd"
+    record_session(open_session(session_dir), out, RecordOptions(diagnostics=False))
+    env = {k: v for k, v in ENV.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    done = kinlog("view", str(out), env=env, timeout=30)
+    assert done.returncode == 1 and "--web" in one_error_line(done.stderr)
+
+
+def test_view_web_serves_the_web_viewer_on_loopback(session_dir: Path, tmp_path: Path) -> None:
+    import urllib.request
+
+    out = tmp_path / "w.rrd"
+    record_session(open_session(session_dir), out, RecordOptions(diagnostics=False))
+    web, grpc = _free_port(), _free_port()
+    viewer = subprocess.Popen(
+        [sys.executable, "-m", "kinlog.cli", "view", str(out), "--web",
+         "--web-port", str(web), "--port", str(grpc)],
+        stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        line, deadline = "", time.monotonic() + 60
+        while "web viewer on" not in line and time.monotonic() < deadline:
+            line = viewer.stderr.readline() if viewer.stderr else ""
+        assert f"http://127.0.0.1:{web}/?url=" in line, line
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as page:
+            assert page.status == 200
+    finally:
+        viewer.send_signal(signal.SIGINT)
+        viewer.wait(timeout=20)

@@ -104,9 +104,12 @@ def record_command(
     ``--method`` is the primary method, logged with every diagnostic; ``--methods`` adds
     methods logged with their skeleton and error (default with mocap: centre and average,
     so the overview compares them)."""
+    from kinlog.record.live import LiveOptions, serve_web_viewer
+
+    live = LiveOptions(spawn=spawn, connect=connect, serve=serve, port=port)
+    live.check()  # a dead --connect or a taken --serve port fails before any heavy work
     from fusion import METHOD_NAMES
     from kinlog.evaluate.truth import mocap_truth
-    from kinlog.record.live import LiveOptions, serve_web_viewer
     from kinlog.record.recorder import RecordOptions, record_session
     from kinlog.session.directory import open_session
 
@@ -129,7 +132,6 @@ def record_command(
         all_bodies=all_bodies,
         focus_joint=focus_joint,
     )
-    live = LiveOptions(spawn=spawn, connect=connect, serve=serve, port=port)
     if web and serve:
         raise KinlogError("--web serves the recording itself; drop --serve")
     scratch = None

@@ -17,11 +17,13 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote, urlparse
 
-import rerun as rr
-
 from kinlog.errors import KinlogError
+
+if TYPE_CHECKING:
+    import rerun as rr
 
 VIEWER_PORT = 9876
 """The port a Rerun viewer listens on by default (``--spawn`` starts one there)."""
@@ -118,6 +120,8 @@ class LiveOptions:
         running viewer on the port is reused)."""
         if not self.spawn:
             return
+        import rerun as rr
+
         try:
             rr.spawn(
                 port=self.spawn_port,
@@ -131,6 +135,8 @@ class LiveOptions:
 
     def sinks(self) -> list[object]:
         """The Rerun sinks for these options (after `check` and `start`)."""
+        import rerun as rr
+
         sinks: list[object] = []
         if self.spawn:
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.spawn_port}/proxy"))
