@@ -279,7 +279,14 @@ def test_real_files_curate_into_one_report(threads: Client, shared_data: Path, t
     assert len(kinect) == 7 and all(0 < r["jitter_ms2"] < 50 for r in kinect)
     assert all(r["swap_events"] == 0 and r["bone_cv"] < 0.1 for r in kinect)
     text = result.summary.read_text()
-    assert f"| error | {len(rows) - len(readable)} |" in text
+    # The Azure orientation CSVs are companions of their positions files, not error rows.
+    orientations = {p for p in rows if p.endswith("_orientations_3d.csv")}
+    assert len(orientations) == 2
+    assert f"| error | {len(rows) - len(readable) - len(orientations)} |" in text
+    assert "- 2 companion files" in text
+    for path in orientations:
+        partner = path.replace("_orientations_3d.csv", "_positions_3d.csv")
+        assert f"- `{path}` belongs to `{partner}`" in text
     assert "![flags](real_plots/flags.png)" in text
     assert (tmp_path / "real_plots" / "tracked_share.png").stat().st_size > 1000
 

@@ -40,8 +40,25 @@ MANY_GAPS = 0.05
 
 
 JITTER_MAX_MS2 = 50.0
-"""``jittery``: real Kinect v2 and Azure streams measure 2-20 m/s^2 (../shared/data); 50 m/s^2
-(5 g on the median joint) is shake or jumps, not human motion."""
+"""``jittery`` for a Kinect at `JITTER_RATE_HZ`: real Kinect v2 and Azure streams measure
+2-20 m/s^2 (../shared/data); 50 m/s^2 (5 g on the median joint) is shake or jumps, not human
+motion."""
+
+
+MOCAP_JITTER_MAX_MS2 = 20.0
+"""``jittery`` for mocap, at `JITTER_RATE_HZ`-equivalent: optical mocap is an order of
+magnitude less noisy than a Kinect, so its bar is lower before the rate scaling (the Motive
+export here: 15.5 m/s^2 at 360 Hz, far under its scaled bar of 2880)."""
+
+
+JITTER_RATE_HZ = 30.0
+"""The rate the jitter bars are stated at. A three-point second difference turns position
+noise sigma into acceleration noise sqrt(6) sigma rate^2, so the bar scales with
+(rate / 30 Hz)^2: a clean 120 Hz mocap measures 16 times what it would at 30 Hz."""
+
+
+MOCAP_FORMATS = frozenset({"motive_csv", "c3d", "bvh", "trc"})
+"""Capture-file formats whose streams are mocap (a session says so by the source's role)."""
 
 
 BONE_CV_MAX = 0.1
@@ -86,12 +103,40 @@ class Rule:
     threshold: float
     means: str
 
+    def threshold_for(self, row: dict[str, Any]) -> float:
+        """The threshold this row is held to (the same for every row, but see `JitterRule`)."""
+        del row
+        return self.threshold
+
     def applies(self, row: dict[str, Any]) -> bool:
         """True when the row's value breaks the rule."""
         value = row.get(self.column)
         if value is None or (isinstance(value, float) and np.isnan(value)):
             return False
-        return value > self.threshold if self.above else value < self.threshold
+        threshold = self.threshold_for(row)
+        return value > threshold if self.above else value < threshold
+
+
+def is_mocap(row: dict[str, Any]) -> bool:
+    """Whether a report row is a mocap stream: a session source in the mocap role, or a
+    capture file of a mocap format."""
+    return row.get("role") == "mocap" or row.get("format") in MOCAP_FORMATS
+
+
+@dataclass(frozen=True)
+class JitterRule(Rule):
+    """``jittery`` held to a bar per source kind (Kinect or mocap) at `JITTER_RATE_HZ`,
+    scaled by the stream's (rate / 30 Hz)^2 (see `JITTER_RATE_HZ`)."""
+
+    mocap_threshold: float = MOCAP_JITTER_MAX_MS2
+
+    def threshold_for(self, row: dict[str, Any]) -> float:
+        """The bar for this row's kind and rate (the 30 Hz bar when the rate is unknown)."""
+        base = self.mocap_threshold if is_mocap(row) else self.threshold
+        rate = row.get("rate_hz")
+        if not isinstance(rate, (int, float)) or not np.isfinite(rate) or rate <= 0:
+            return base
+        return base * (float(rate) / JITTER_RATE_HZ) ** 2
 
 
 RULES: tuple[Rule, ...] = (
@@ -100,7 +145,9 @@ RULES: tuple[Rule, ...] = (
          f"tracked share under {LOW_TRACKING:g}"),
     Rule("many_gaps", "dropped_share", True, MANY_GAPS,
          f"over {100 * MANY_GAPS:g} % of frames dropped"),
-    Rule("jittery", "jitter_ms2", True, JITTER_MAX_MS2, f"jitter over {JITTER_MAX_MS2:g} m/s^2"),
+    JitterRule("jittery", "jitter_ms2", True, JITTER_MAX_MS2,
+               f"jitter over {JITTER_MAX_MS2:g} m/s^2 (Kinect) or {MOCAP_JITTER_MAX_MS2:g} "
+               f"(mocap) at {JITTER_RATE_HZ:g} Hz, times (rate / {JITTER_RATE_HZ:g} Hz)^2"),
     Rule("bone_unstable", "bone_cv", True, BONE_CV_MAX, f"bone-length CV over {BONE_CV_MAX:g}"),
     Rule("swaps", "swap_events", True, SWAPS_MAX, f"more than {SWAPS_MAX} left/right swaps"),
     Rule("disagreement", "disagreement_m", True, DISAGREEMENT_MAX_M,
@@ -138,6 +185,22 @@ def main_body_frames(table: pa.Table) -> MainBody:
 def _median(values: np.ndarray) -> float | None:
     values = values[np.isfinite(values)]
     return float(np.median(values)) if len(values) else None
+
+
+AZURE_COMPANION = ("_orientations_3d.csv", "_positions_3d.csv")
+"""An Azure Kinect orientation export and the positions file it belongs to (``NAME_
+orientations_3d.csv`` beside ``NAME_positions_3d.csv``): the converter reads the pair through
+the positions file, so the orientation file alone is a companion, not a failed item."""
+
+
+def companion_of(path: str, paths: set[str]) -> str | None:
+    """The positions file (among the corpus-relative ``paths``) an orientation CSV at
+    ``path`` belongs to, or None when ``path`` is no such companion."""
+    orientations, positions = AZURE_COMPANION
+    if not path.lower().endswith(orientations):
+        return None
+    partner = path[: -len(orientations)] + positions
+    return partner if partner in paths else None
 
 
 def duplicated_frames(table: pa.Table) -> int:
