@@ -64,8 +64,14 @@ def test_orientation_csvs_are_companions_and_cut_tables_say_so(tmp_path: Path) -
     rows.append(_row("a/x_positions_3d.csv", format="azure_kinect_csv"))
     rows.append(_row("a/x_orientations_3d.csv", error="header lacks 32 columns",
                      flags=["error"], badness=10.0))  # fmt: skip
-    rows.append(_row("b/y_orientations_3d.csv", error="header lacks 32 columns",
-                     flags=["error"], badness=10.0))  # fmt: skip (no positions file: an error)
+    rows.append(
+        _row(
+            "b/y_orientations_3d.csv",
+            error="header lacks 32 columns",
+            flags=["error"],
+            badness=10.0,
+        )
+    )  # fmt: skip (no positions file: an error)
     rows.append(_row("m.csv", format="motive_csv", rate_hz=120.0))
     assert companion_of("a/x_orientations_3d.csv", {r["path"] for r in rows}) == (
         "a/x_positions_3d.csv"

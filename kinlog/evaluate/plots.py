@@ -175,9 +175,11 @@ def _plot_method(
     if predicted is None or not predicted.any():
         ax.plot(t, values, lw=0.9, color=color, label=label)  # type: ignore[attr-defined]
         return
-    # extend each stretch by one sample so solid and dashed pieces meet
-    solid = np.where(~predicted | np.roll(~predicted, 1), values, np.nan)
-    dashed = np.where(predicted | np.roll(predicted, -1), values, np.nan)
+    # the dashed piece reaches the observed samples on both sides, so the pieces meet
+    after, before = np.roll(predicted, 1), np.roll(predicted, -1)
+    after[0] = before[-1] = False
+    solid = np.where(~predicted, values, np.nan)
+    dashed = np.where(predicted | after | before, values, np.nan)
     ax.plot(t, solid, lw=0.9, color=color, label=label)  # type: ignore[attr-defined]
     ax.plot(t, dashed, lw=0.9, color=color, ls="--")  # type: ignore[attr-defined]
 
