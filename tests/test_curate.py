@@ -283,7 +283,7 @@ def test_real_files_curate_into_one_report(threads: Client, shared_data: Path, t
     orientations = {p for p in rows if p.endswith("_orientations_3d.csv")}
     assert len(orientations) == 2
     assert f"| error | {len(rows) - len(readable) - len(orientations)} |" in text
-    assert "- 2 companion files" in text
+    assert "- 2 companion files" in text, text
     for path in orientations:
         partner = path.replace("_orientations_3d.csv", "_positions_3d.csv")
         assert f"- `{path}` belongs to `{partner}`" in text

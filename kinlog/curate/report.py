@@ -197,10 +197,11 @@ def write_summary(table: pa.Table, report: Path, corpus: Path, skipped: list[str
     """REPORT.md beside the Parquet, its plots in ``REPORT_plots/``."""
     markdown, plots_dir = summary_paths(report)
     plots_dir.mkdir(parents=True, exist_ok=True)
-    rows, _ = companions(table.to_pylist())
-    plots = [tracked_share_figure(rows, plots_dir / "tracked_share.png"),
-             flags_figure(rows, plots_dir / "flags.png"),
-             joint_tracking_figure(rows, plots_dir / "joint_tracking.png")]  # fmt: skip
+    rows = table.to_pylist()
+    kept, _ = companions(rows)
+    plots = [tracked_share_figure(kept, plots_dir / "tracked_share.png"),
+             flags_figure(kept, plots_dir / "flags.png"),
+             joint_tracking_figure(kept, plots_dir / "joint_tracking.png")]  # fmt: skip
     text = summary_markdown(rows, corpus, skipped, [p for p in plots if p], report.parent)
     with atomic_path(markdown) as tmp:
         tmp.write_text(text, encoding="utf-8")
