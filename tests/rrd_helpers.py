@@ -55,6 +55,7 @@ def recording_ids(path: Path) -> list[str]:
 def stacked(columns: dict[str, dict[str, list]], entities: list[str]) -> np.ndarray:
     """(frames, len(entities), series) scalars of several entities with one value list per
     frame each (per-sensor quantities), NaN for null."""
+
     def rows(entity: str) -> np.ndarray:
         values = columns[entity]["Scalars:scalars"]
         return np.array([[np.nan if v is None else v for v in row] for row in values], float)

@@ -5,7 +5,8 @@
 
 For each tab shown (overview, trust) it saves the recording's default blueprint with that
 tab active as a ``.rbl`` and renders ``demo.rrd`` with it in the real viewer, headless
-(``viewer-shot``, from the project's shared checks), then shrinks the PNG to 1600 px wide.
+(``viewer-shot``, from the project's shared checks), then shrinks the PNG to 1600 px wide
+and 128 colours (under 300 KB).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from PIL import Image
 
 from kinlog.record.blueprint import blueprint
 from kinlog.record.recorder import NOISE_SD_CAP_CM, RecordOptions, scene_of
@@ -33,11 +36,9 @@ def main() -> None:
             blueprint(scene, NOISE_SD_CAP_CM, active=tab).save("kinlog", layout)
             raw = Path(tmp) / name
             subprocess.run([str(VIEWER_SHOT), str(rrd), str(layout), "-o", str(raw)], check=True)
-            from PIL import Image
-
-            with Image.open(raw) as image:
+            with Image.open(raw) as image:  # a dark UI: 128 colours keep it sharp and small
                 small = image.convert("RGB").resize((1600, 900), Image.LANCZOS)
-                small.save(out / name, optimize=True)
+                small.quantize(128, dither=Image.Dither.NONE).save(out / name, optimize=True)
             print(out / name)
 
 

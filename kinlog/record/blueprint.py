@@ -43,18 +43,18 @@ white and yellow are left to the fused skeleton and the truth)."""
 FUSED_COLOR: RGB = (255, 255, 255)
 TRUTH_COLOR: RGB = (255, 215, 0)
 MOCAP_COLOR: RGB = (200, 170, 40)
-METHOD_COLORS: list[RGB] = [(255, 255, 255), (150, 200, 255), (255, 150, 150), (170, 240, 170)]
+METHOD_COLORS: list[RGB] = [(255, 255, 255), (70, 160, 255), (255, 100, 90), (110, 220, 110)]
 """Per recorded method, in order (the primary is white like its skeleton)."""
 OTHER_METHOD_COLOR: RGB = (140, 140, 190)
 
 # Point radii, m: the fused skeleton and the truth are drawn bigger than any sensor's.
-FUSED_RADIUS = 0.022
+FUSED_RADIUS = 0.025
 TRUTH_RADIUS = 0.018
 METHOD_RADIUS = 0.012
 MOCAP_RADIUS = 0.010
 SENSOR_RADIUS_MIN = 0.004
 """Radius of a sensor's joint that carries no weight (distrusted, or not fused), m."""
-SENSOR_RADIUS_FULL = 0.034
+SENSOR_RADIUS_FULL = 0.060
 """Radius of a sensor's joint that carries all the weight of its fused joint, m; the radius
 grows linearly with the weight in between, so a distrusted sensor visibly shrinks."""
 
@@ -259,5 +259,5 @@ def blueprint(scene: Scene, noise_cap_cm: float, active: str = "overview") -> rr
         # the plots and the 3D view get the screen; the panels are one click away
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline="frame", state="collapsed", play_state="paused"),
+        rrb.TimePanel(timeline="frame", state="collapsed", play_state="following"),
     )

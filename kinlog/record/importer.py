@@ -24,7 +24,13 @@ import rerun as rr
 from converters.errors import ConversionError
 from converters.registry import detect, open_reader
 from converters.schema import positions_array, tracking_array
-from kinlog.record.layout import send_skeleton, skeleton_class, time_indexes, view_coordinates
+from kinlog.record.layout import (
+    hide_labels,
+    send_skeleton,
+    skeleton_class,
+    time_indexes,
+    view_coordinates,
+)
 
 # Formats left to Rerun's own importers (it reads .mcap natively; .rrd is its own format).
 LEFT_TO_RERUN = (".mcap", ".rrd", ".rbl")
@@ -77,6 +83,7 @@ def log_file(rec: rr.RecordingStream, path: Path, prefix: str = "") -> int:
         )
         start: int | None = None
         first_body: int | None = None
+        labelled: set[str] = set()
         for batch in reader.batches():
             t_ns = batch.column("timestamp_ns").to_numpy()
             start = int(t_ns[0]) if start is None else start
@@ -90,6 +97,9 @@ def log_file(rec: rr.RecordingStream, path: Path, prefix: str = "") -> int:
                 entity = f"{root}/{reader.source}/skeleton"
                 if body != first_body:
                     entity += f"/body_{body}"
+                if entity not in labelled:  # joint names on hover, not a knot of text
+                    hide_labels(rec, entity)
+                    labelled.add(entity)
                 send_skeleton(
                     rec,
                     entity,

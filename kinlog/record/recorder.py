@@ -57,7 +57,7 @@ DEFAULT_FOCUS_JOINT = "KneeRight"
 """The trust panel's joint unless ``--focus-joint`` says otherwise (a knee: often occluded,
 so the sensors disagree and the weights move)."""
 
-EYE_BEHIND_M, EYE_HEIGHT_M = 1.5, 3.0
+EYE_BEHIND_M, EYE_HEIGHT_M = 0.6, 2.6
 """Where the 3D view's camera starts: this far behind the reference camera (seen from the
 subject) and this high above the floor, looking at the subject's hips: the subject in the
 middle, every camera in sight and the reference's frustum out of the way."""
@@ -174,10 +174,9 @@ class Recorder:
                         if q in points
                         else rr.SeriesLines(names=names, colors=[color] * len(joints))
                     )
-                for flag in ("capped", "discontinuous"):
-                    styles[f"fusion/{flag}/{sensor}"] = _points(
-                        [f"{sensor} {j} {flag}" for j in joints], [color] * len(joints)
-                    )
+                styles[f"fusion/capped/{sensor}"] = _points(
+                    [f"{sensor} {j} capped" for j in joints], [color] * len(joints)
+                )
                 styles[f"fusion/swapped/{sensor}"] = _points([f"{sensor} swapped"], [color])
             colors = [style.sensor_color(s) for s in range(len(self.sensors))]
             for flag in ("capped", "discontinuous"):
@@ -429,13 +428,12 @@ class Recorder:
             for quantity, values in per_sensor.items():
                 self._scalars(f"fusion/{quantity}/{sensor}", index, values[:, s])
             self._scalars(f"fusion/swapped/{sensor}", index, swapped[:, s : s + 1])
-            for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
-                rows = np.flatnonzero(mask[:, s].any(axis=1))  # sparse: frames with a flag
-                if len(rows):
-                    values = np.where(mask[rows, s], 1.0, np.nan)
-                    self._scalars(
-                        f"fusion/{flag}/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
-                    )
+            rows = np.flatnonzero(capped[:, s].any(axis=1))  # only frames with a flag
+            if len(rows):
+                values = np.where(capped[rows, s], 1.0, np.nan)
+                self._scalars(
+                    f"fusion/capped/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
+                )
         seen = np.isfinite(noise)
         with np.errstate(invalid="ignore", divide="ignore"):
             for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
