@@ -5,8 +5,12 @@ process, then records each in a fresh child (default, average and centre, diagno
 errors against the mocap) and reports frames/s, peak memory (the child's VmHWM, and its
 peak anonymous memory, which leaves out the page cache of the memory-mapped session files)
 and file size; the baseline, run in the same child, is fusing the same three methods without Rerun,
-so the ratio says what logging adds. Target here: 10 minutes under 30 s and 1 GB, its peak
-memory within 25 % of the 1-minute one.
+so the ratio says what logging adds (and, on a loaded machine, is the fair comparison:
+both legs run in the same child). Target here: 10 minutes under 30 s and 1 GB, its peak
+memory within 25 % of the 1-minute one; the recording layout of issue #16 (trust weights,
+capped noise and flags, truth on the grid, error means, focus-joint entities) within 15 % of
+the layout before it in file size and in that ratio. ``--json`` also gives the uncompressed
+size per entity family (``sizes``), what each entity costs.
 
     python benchmarks/bench_record.py [--minutes 10] [--json]
 """
@@ -103,6 +107,10 @@ def main() -> None:
         f"peak memory, {args.minutes:g} min vs 1 min: {100 * doc['peak_memory_growth']:+.0f} % "
         f"(anonymous: {100 * doc['peak_anon_growth']:+.0f} %)"
     )
+    print(f"uncompressed MB per entity family, {args.minutes:g} min:")
+    for family, size in long["sizes"].items():
+        if size > 1e5:
+            print(f"  {family:32} {size / 1e6:8.2f}")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,9 @@ def main() -> None:
             layout = Path(tmp) / f"{tab}.rbl"
             blueprint(scene, NOISE_SD_CAP_CM, active=tab).save("kinlog", layout)
             raw = Path(tmp) / name
-            subprocess.run([str(VIEWER_SHOT), str(rrd), str(layout), "-o", str(raw)], check=True)
+            # --port auto: a fresh viewer even when another one listens on 9876
+            shot = [str(VIEWER_SHOT), str(rrd), str(layout), "--port", "auto", "-o", str(raw)]
+            subprocess.run(shot, check=True)
             with Image.open(raw) as image:  # a dark UI: 128 colours keep it sharp and small
                 small = image.convert("RGB").resize((1600, 900), Image.LANCZOS)
                 small.quantize(128, dither=Image.Dither.NONE).save(out / name, optimize=True)

@@ -57,10 +57,10 @@ DEFAULT_FOCUS_JOINT = "KneeRight"
 """The trust panel's joint unless ``--focus-joint`` says otherwise (a knee: often occluded,
 so the sensors disagree and the weights move)."""
 
-EYE_BEHIND_M, EYE_HEIGHT_M = 0.6, 2.6
-"""Where the 3D view's camera starts: this far behind the reference camera (seen from the
-subject) and this high above the floor, looking at the subject's hips: the subject in the
-middle, every camera in sight and the reference's frustum out of the way."""
+EYE_DISTANCE_M, EYE_HEIGHT_M = 2.8, 2.0
+"""Where the 3D view's camera starts: this far from where the subject stood, towards the
+reference camera, and this high above the floor, looking at the hips: the subject fills the
+view, so the sensors' trust radii read (scroll out to see the cameras)."""
 
 # Kinect v2 depth camera: 512 x 424 pixels, focal length ~365 px (the nominal intrinsics).
 DEPTH_RESOLUTION = (512, 424)
@@ -586,9 +586,8 @@ def scene_of(session: Session, options: RecordOptions, has_truth: bool) -> Scene
     if np.linalg.norm(forward) < 1e-6:
         forward = np.array([0.0, 0.0, 1.0]) - up[2] * up
     forward = forward / np.linalg.norm(forward)
-    # behind the reference camera (at the global origin) and above it, looking down
-    behind = float(np.linalg.norm(origin - (origin @ up) * up)) + EYE_BEHIND_M
-    eye = origin - behind * forward + EYE_HEIGHT_M * up
+    # on the reference camera's side of the subject (it sits at the global origin), above
+    eye = origin - EYE_DISTANCE_M * forward + EYE_HEIGHT_M * up
     target = origin + 0.8 * up
     return Scene(
         sensors=[s.name for s in session.manifest.kinects],
