@@ -199,7 +199,9 @@ def blueprint(scene: Scene, noise_cap_cm: float, active: str = "overview") -> rr
     )
     tabs: list[rrb.Container | rrb.View] = [overview]
     if scene.diagnostics:
-        tabs.append(rrb.Vertical(*trust_views(scene, noise_cap_cm), name="trust"))
+        tabs.append(
+            rrb.Vertical(*trust_views(scene, noise_cap_cm), row_shares=[3, 2, 2, 1.5], name="trust")
+        )
         per_sensor = [
             ("weight", "weight (share of the fused joint, 0-1)"),
             ("noise", f"noise sd (cm, capped at {noise_cap_cm:g})"),
