@@ -19,6 +19,7 @@ from rrd_helpers import read_rrd
 
 from converters.ntu import NtuReader
 from converters.schema import positions_array
+from kinlog.record.live import port_is_free
 from kinlog.record.recorder import RecordOptions, record_session, size_report
 from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.samples import wave_motion, write_kinect_csv
@@ -263,3 +264,8 @@ def test_view_web_serves_the_web_viewer_on_loopback(session_dir: Path, tmp_path:
     finally:
         viewer.send_signal(signal.SIGINT)
         viewer.wait(timeout=20)
+    # Ctrl-C stopped the viewer binary too, not only its Python wrapper: the ports are free
+    deadline = time.monotonic() + 15
+    while not (port_is_free(web) and port_is_free(grpc)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert port_is_free(web) and port_is_free(grpc)

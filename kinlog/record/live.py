@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -190,8 +191,14 @@ def serve_web_viewer(
         "--web-viewer-port", str(web_port), "--port", str(grpc_port),
     ]  # fmt: skip
     env = {**os.environ, "BROWSER": "true"}  # serve only; opening a browser is the user's call
+    # its own process group: `python -m rerun` runs the viewer binary as a child and does
+    # not pass a SIGTERM on, so the whole group is stopped at the end
     viewer = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
+        command,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
     )
     try:
         deadline = time.monotonic() + 30
@@ -208,10 +215,23 @@ def serve_web_viewer(
     except KeyboardInterrupt:
         pass
     finally:
-        if viewer.poll() is None:
-            viewer.terminate()
-            try:
-                viewer.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                viewer.kill()
+        _stop_group(viewer)
     return 0
+
+
+def _stop_group(process: subprocess.Popen[bytes]) -> None:
+    """Stop a child started with its own session and everything in its process group:
+    SIGINT (the viewer's Ctrl-C), then SIGTERM, then SIGKILL, a few seconds apart."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(process.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            continue
+        try:  # the wrapper is gone; its viewer child may not be
+            os.killpg(process.pid, 0)
+        except ProcessLookupError:
+            break
