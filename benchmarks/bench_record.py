@@ -5,8 +5,12 @@ process, then records each in a fresh child (default, average and centre, diagno
 errors against the mocap) and reports frames/s, peak memory (the child's VmHWM, and its
 peak anonymous memory, which leaves out the page cache of the memory-mapped session files)
 and file size; the baseline, run in the same child, is fusing the same three methods without Rerun,
-so the ratio says what logging adds. Target here: 10 minutes under 30 s and 1 GB, its peak
-memory within 25 % of the 1-minute one.
+so the ratio says what logging adds (and, on a loaded machine, is the fair comparison:
+both legs run in the same child). Target here: 10 minutes under 30 s and 1 GB, its peak
+memory within 25 % of the 1-minute one; the recording layout of issue #16 (trust weights,
+capped noise and flags, truth on the grid, error means, focus-joint entities) within 15 % of
+the layout before it in file size and in that ratio. ``--json`` also gives the uncompressed
+size per entity family (``sizes``), what each entity costs.
 
     python benchmarks/bench_record.py [--minutes 10] [--json]
 """
@@ -23,7 +27,7 @@ from pathlib import Path
 
 SIMULATE = """
 from kinlog.simulate.motion import builtin_motion
-from kinlog.simulate import simulate_session
+from kinlog.simulate.writer import simulate_session
 simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
 """
 
@@ -37,8 +41,8 @@ def sample():  # peak anonymous memory: VmHWM minus the mapped session files' pa
         anon[0] = max(anon[0], status("RssAnon"))
         time.sleep(0.01)
 threading.Thread(target=sample, daemon=True).start()
-from kinlog.evaluate import mocap_truth
-from kinlog.record import RecordOptions, record_session
+from kinlog.evaluate.truth import mocap_truth
+from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
 session = open_session({path!r})
@@ -54,8 +58,8 @@ summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
                          truth=mocap_truth(session))
 record_s = time.perf_counter() - start
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
-                  "bytes": summary.bytes, "peak_rss_mb": status("VmHWM") / 1024,
-                  "peak_anon_mb": anon[0] / 1024}}))
+                  "bytes": summary.bytes, "sizes": summary.sizes,
+                  "peak_rss_mb": status("VmHWM") / 1024, "peak_anon_mb": anon[0] / 1024}}))
 """
 
 
@@ -103,6 +107,10 @@ def main() -> None:
         f"peak memory, {args.minutes:g} min vs 1 min: {100 * doc['peak_memory_growth']:+.0f} % "
         f"(anonymous: {100 * doc['peak_anon_growth']:+.0f} %)"
     )
+    print(f"uncompressed MB per entity family, {args.minutes:g} min:")
+    for family, size in long["sizes"].items():
+        if size > 1e5:
+            print(f"  {family:32} {size / 1e6:8.2f}")
 
 
 if __name__ == "__main__":
