@@ -97,6 +97,8 @@ class SkeletonReader(Protocol):
     """A reader of one skeleton stream in the common schema."""
 
     path: Path
+    source: str
+    """The source name stored in the rows (the file's stem unless given)."""
     meta: StreamMeta
     schema: pa.Schema
     report: ConversionReport

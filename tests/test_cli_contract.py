@@ -140,3 +140,13 @@ def test_allow_truncated_from_the_command_line(tmp_path: Path) -> None:
     report = json.loads(done.stdout)["sources"][0]["conversion"]
     assert 0 < report["rows"] < 60 and report["truncated"] == 60 - report["rows"]
     assert report["records"] == report["rows"] + sum(report["dropped"].values())
+
+
+def test_the_importer_declines_with_rerun_s_own_code() -> None:
+    """The importer keeps Rerun out of a declined file's start-up; its exit code must still be
+    the one the viewer expects."""
+    import rerun as rr
+
+    from kinlog.record.importer import INCOMPATIBLE_EXIT_CODE
+
+    assert rr.EXTERNAL_IMPORTER_INCOMPATIBLE_EXIT_CODE == INCOMPATIBLE_EXIT_CODE

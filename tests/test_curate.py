@@ -269,7 +269,10 @@ def test_real_files_curate_into_one_report(threads: Client, shared_data: Path, t
     readable = {p for p, r in rows.items() if r["error"] is None}
     assert readable.issuperset(READABLE_REAL)
     assert (set(rows) - readable).issuperset(UNREADABLE_REAL)
-    assert all(rows[p]["flags"] == ["error"] for p in set(rows) - readable)
+    companions = {p for p in set(rows) - readable if p.endswith("_orientations_3d.csv")}
+    assert companions  # the Azure orientation CSVs sit beside their positions files
+    assert all(rows[p]["flags"] == ["companion"] for p in companions)
+    assert all(rows[p]["flags"] == ["error"] for p in set(rows) - readable - companions)
     meta = json.loads(table.schema.metadata[METADATA_KEY])
     assert meta["skipped"] == result.skipped and meta["joints"] == list(KINECT_V2.joints)
     for path in readable:

@@ -39,8 +39,17 @@ def session_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             motion.positions[JUMP] += np.array([0.4, 0.0, 0.0])
         write_kinect_csv(tmp / f"k{i}.csv", motion, frames=frames)
         inputs.append((f"k{i}", tmp / f"k{i}.csv"))
-    create_session(tmp / "session", inputs)
+    create_session(tmp / "session", inputs, calibration=identity_extrinsics(tmp, 3))
     return tmp / "session"
+
+
+def identity_extrinsics(folder: Path, n: int) -> Path:
+    """Known extrinsics for sensors k0..k<n-1> that share one frame: the identity, given (an
+    identity nobody gave is a placeholder, and its sensor is left out of fusion)."""
+    path = folder / "extrinsics.toml"
+    eye = "[[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]"
+    path.write_text("".join(f"k{i} = {eye}\n" for i in range(n)))
+    return path
 
 
 def truth_of(session_dir: Path):
@@ -263,6 +272,7 @@ def test_record_logs_error_and_truth_against_the_session_mocap(tmp_path: Path) -
         tmp_path / "s",
         [(f"k{i}", tmp_path / f"k{i}.csv") for i in range(2)],
         mocap=[("mocap", tmp_path / "mocap.csv")],
+        calibration=identity_extrinsics(tmp_path, 2),
     )
     out = tmp_path / "m.rrd"
     result = runner.invoke(app, ["record", str(tmp_path / "s"), "-o", str(out)])

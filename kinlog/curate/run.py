@@ -21,8 +21,14 @@ from converters.registry import open_reader
 from converters.schema import (
     kinlog_version,
 )
-from kinlog.curate.items import SESSION, Item, ItemResult, describe, discover
-from kinlog.curate.metrics import RULES, disagreement, mocap_error_cm, summarised
+from kinlog.curate.items import FILE, SESSION, Item, ItemResult, describe, discover
+from kinlog.curate.metrics import (
+    AZURE_COMPANION,
+    RULES,
+    disagreement,
+    mocap_error_cm,
+    summarised,
+)
 from kinlog.curate.report import flag_counts, summary_paths, write_summary
 from kinlog.curate.store import (
     PartWriter,
@@ -130,10 +136,25 @@ def finished(item: Item, rows: list[dict[str, Any]], sha: str | None, size: int 
     common = {"path": item.path, "kind": item.kind, "sha256": sha, "size_bytes": size,
               "kinlog_version": kinlog_version(), "computed_at": datetime.now(UTC),
               "seconds": None if started is None else time.perf_counter() - started}  # fmt: skip
+    companion = _companion_on_disk(item)
     for row in rows:
         row.update(common)
-        row["flags"] = ["error"] if row.get("error") else [r.flag for r in RULES if r.applies(row)]
+        if row.get("error"):
+            # an Azure orientation CSV read alone fails by design: it belongs to its positions
+            # file (`--orientations`), so it is a companion, not a bad item
+            row["flags"] = ["companion"] if companion else ["error"]
+        else:
+            row["flags"] = [r.flag for r in RULES if r.applies(row)]
     return rows
+
+
+def _companion_on_disk(item: Item) -> bool:
+    """Whether ``item`` is an Azure orientation CSV whose positions file lies beside it."""
+    orientations, positions = AZURE_COMPANION
+    if item.kind != FILE or not item.location.name.lower().endswith(orientations):
+        return False
+    name = item.location.name[: -len(orientations)] + positions
+    return (item.location.parent / name).is_file()
 
 
 def result_of(future: Future, item: Item) -> ItemResult:

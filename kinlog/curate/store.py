@@ -161,7 +161,8 @@ def finalise(table: pa.Table) -> pa.Table:
              for row, original in zip(table.column("flags").to_pylist(), originals,
                                       strict=True)]  # fmt: skip
     tracked = table.column("tracked_share").to_numpy(zero_copy_only=False).astype(np.float64)
-    badness = [ERROR_WEIGHT * ("error" in f) + sum(x != "error" for x in f) for f in flags]
+    badness = [ERROR_WEIGHT * ("error" in f) + sum(x not in ("error", "companion") for x in f)
+               for f in flags]
     badness = np.array(badness) + (1.0 - np.nan_to_num(tracked, nan=1.0))
     for name, values in (("duplicate_of", originals), ("flags", flags), ("badness", badness)):
         index = table.schema.get_field_index(name)

@@ -72,6 +72,8 @@ class Trajectory:
     times_s: np.ndarray  # (frames,) from the grid's start
     truth: np.ndarray  # (frames, 3)
     methods: dict[str, np.ndarray]  # (frames, 3) each
+    observed: np.ndarray | None = None
+    """(frames,) bool: some sensor saw the joint (else the filters only predicted it)."""
 
 
 @dataclass(frozen=True)
@@ -201,6 +203,7 @@ class SessionEvaluator:
         frames = self.plan.grid.frames
         traces = {m: MethodTrace(self.joints, self.bones, self.traced, frames) for m in configs}
         truth_trace = MethodTrace(self.joints, self.bones, self.traced, frames)
+        seen = np.zeros(frames, dtype=bool)  # the traced joint observed by some sensor
         for start, times, fused in fused_chunks(
             self.session, self.plan, configs, self.options.chunk
         ):
@@ -208,6 +211,10 @@ class SessionEvaluator:
             everywhere = np.ones(truth.shape[:2], dtype=bool)
             truth_trace.add(start, times, truth, everywhere, everywhere, truth)
             common = np.logical_and.reduce([observed for _, observed in fused.values()])
+            if self.traced is not None:
+                seen[start : start + len(times)] = np.logical_or.reduce(
+                    [observed[:, self.traced] for _, observed in fused.values()]
+                )
             for m, trace in traces.items():
                 estimate, observed = fused[m]
                 scored = {"observed": observed, "common": common, "all": everywhere}
@@ -221,13 +228,13 @@ class SessionEvaluator:
             alignment=self.alignment,
             mocap=self.truth.name,
             unmapped=self.truth.unmapped,
-            trajectory=self._trajectory(traces, truth_trace),
+            trajectory=self._trajectory(traces, truth_trace, seen),
             calibration_error=calibration_error(self.session),
             coverage=self.session.coverage(self.plan),
         )
 
     def _trajectory(
-        self, traces: Mapping[str, MethodTrace], truth_trace: MethodTrace
+        self, traces: Mapping[str, MethodTrace], truth_trace: MethodTrace, seen: np.ndarray
     ) -> Trajectory | None:
         if self.traced is None or truth_trace.trajectory is None:
             return None
@@ -237,6 +244,7 @@ class SessionEvaluator:
             (times - self.plan.grid.anchor_ns) / 1e9,
             truth_trace.trajectory,
             {m: t.trajectory for m, t in traces.items() if t.trajectory is not None},
+            seen,
         )
 
 

@@ -17,20 +17,18 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-
-import numpy as np
-import rerun as rr
+from typing import TYPE_CHECKING
 
 from converters.errors import ConversionError
-from converters.registry import detect, open_reader
-from converters.schema import positions_array, tracking_array
-from kinlog.record.layout import (
-    hide_labels,
-    send_skeleton,
-    skeleton_class,
-    time_indexes,
-    view_coordinates,
-)
+from converters.registry import detect
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+# The viewer runs this for every file it opens, so a declined file must be fast: numpy,
+# Rerun and the layout load only once the file is known to be ours (see `main`).
+INCOMPATIBLE_EXIT_CODE = 66
+"""``rr.EXTERNAL_IMPORTER_INCOMPATIBLE_EXIT_CODE`` in rerun-sdk 0.41 (checked by a test)."""
 
 # Formats left to Rerun's own importers (it reads .mcap natively; .rrd is its own format).
 LEFT_TO_RERUN = (".mcap", ".rrd", ".rbl")
@@ -69,6 +67,19 @@ def importable(path: Path) -> bool:
 
 def log_file(rec: rr.RecordingStream, path: Path, prefix: str = "") -> int:
     """Log every body of ``path`` as skeletons; returns the rows logged."""
+    import numpy as np
+    import rerun as rr
+
+    from converters.registry import open_reader
+    from converters.schema import positions_array, tracking_array
+    from kinlog.record.layout import (
+        hide_labels,
+        send_skeleton,
+        skeleton_class,
+        time_indexes,
+        view_coordinates,
+    )
+
     root = f"{prefix.rstrip('/')}/world" if prefix else "world"
     rows = 0
     with open_reader(path) as reader:
@@ -116,7 +127,9 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point of ``rerun-importer-kinlog``."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if not importable(args.filepath):
-        sys.exit(rr.EXTERNAL_IMPORTER_INCOMPATIBLE_EXIT_CODE)
+        sys.exit(INCOMPATIBLE_EXIT_CODE)
+    import rerun as rr
+
     rec = rr.RecordingStream(args.application_id or "kinlog", recording_id=args.recording_id)
     rec.stdout()
     try:

@@ -8,6 +8,8 @@ their keypoint ids, ``ViewCoordinates`` from the stream's convention, and the ``
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import rerun as rr
 
@@ -18,8 +20,10 @@ from converters.skeletons import SkeletonModel
 UNIX_EPOCH_THRESHOLD_NS = 978_307_200 * 10**9
 
 
-def view_coordinates(convention: str) -> rr.ViewCoordinates:
-    """The Rerun ViewCoordinates of a schema coordinate convention (kinect_v2_camera: LUF)."""
+def view_coordinates(convention: str) -> Any:
+    """The Rerun ViewCoordinates of a schema coordinate convention (kinect_v2_camera: LUF);
+    typed Any because Rerun's constants are typed as the archetype while ``Pinhole`` takes
+    them as the component."""
     return getattr(rr.ViewCoordinates, COORDINATES[convention].view)
 
 

@@ -134,11 +134,11 @@ class LiveOptions:
         except Exception as err:  # the SDK raises RuntimeError with the OS reason
             raise KinlogError(f"--spawn: could not start the viewer: {err}") from None
 
-    def sinks(self) -> list[object]:
+    def sinks(self) -> list[rr.GrpcSink | rr.GrpcServerSink | rr.FileSink]:
         """The Rerun sinks for these options (after `check` and `start`)."""
         import rerun as rr
 
-        sinks: list[object] = []
+        sinks: list[rr.GrpcSink | rr.GrpcServerSink | rr.FileSink] = []
         if self.spawn:
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.spawn_port}/proxy"))
         if self.connect is not None:

@@ -10,6 +10,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -273,9 +274,12 @@ class Recorder:
                 noise_sd_cap_cm=NOISE_SD_CAP_CM,
             ),
         )
+        transforms: dict[str, Any] = {
+            s.name: s.to_global.reshape(-1).tolist() for s in manifest.sources
+        }
         self.rec.send_property(
             "calibration",
-            rr.AnyValues(**{s.name: s.to_global.reshape(-1).tolist() for s in manifest.sources}),
+            rr.AnyValues(**transforms),
         )
         self.rec.send_property(
             "fusion_config",
@@ -456,7 +460,7 @@ class Recorder:
     ) -> None:
         assert self.truth is not None
         truth = self.truth(t_ns)
-        present = np.isfinite(truth).all(-1)
+        present = np.asarray(np.isfinite(truth).all(-1))
         self._send_skeleton("world/truth/skeleton", index, truth, present, 199)
         evaluation = list(self.skeleton.evaluation)
         for method, res in results.items():
@@ -630,14 +634,17 @@ def record_session(
         tmp = None if output is None else stack.enter_context(atomic_path(output))
         try:
             live.start(rec)
-            sinks = ([rr.FileSink(tmp)] if tmp is not None else []) + live.sinks()
+            sinks: list[rr.GrpcSink | rr.GrpcServerSink | rr.FileSink] = (
+                [rr.FileSink(tmp)] if tmp is not None else []
+            ) + live.sinks()
             rec.set_sinks(*sinks, default_blueprint=blueprint(scene, NOISE_SD_CAP_CM))
             rec.send_recording_name(name)
             recorder = Recorder(session, plan, options, truth, rec)
             recorder.log_static()
             logged = recorder.run()
             if options.all_bodies:
-                for body in plan.bodies.get("bodies", {}):
+                others: dict[str, object] = plan.bodies.get("bodies", {})  # type: ignore[assignment]
+                for body in others:
                     if body != plan.bodies.get("main"):
                         recorder.run_other_body(int(body))
             try:
