@@ -44,7 +44,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None) -> Ite
             n_workers=n,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=":0",
+            dashboard_address="127.0.0.1:0",  # loopback only: the dashboard is unauthenticated
             silence_logs=logging.ERROR,
         ) as cluster,  # fmt: skip
         Client(cluster) as client,

@@ -29,9 +29,11 @@ class Item:
 
     @property
     def rrd_name(self) -> str:
-        """File name of its recording: the relative path with ``/`` as ``__``, so two
-        sessions with the same manifest name do not overwrite each other."""
-        stem = self.location.name if self.path == "." else self.path.replace("/", "__")
+        """File name of its recording: the relative path with ``%`` and ``/`` escaped
+        (``%25``, ``%2F``), so no two paths share a name (``x/y`` and ``x__y`` did) and two
+        sessions with the same manifest name never overwrite each other."""
+        escaped = self.path.replace("%", "%25").replace("/", "%2F")
+        stem = self.location.name if self.path == "." else escaped
         return f"{stem}.rrd"
 
 

@@ -44,6 +44,9 @@ from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import Session, open_session
 from kinlog.session.manifest import SourceSpec
 
+TICK_S = 0.25
+"""How often, while no item finishes, the run looks whether finished rows are due a flush."""
+
 
 def file_row(item: Item) -> dict[str, Any]:
     """The row of a capture file, read once through its converter."""
@@ -169,7 +172,7 @@ def result_of(future: Future, item: Item) -> ItemResult:
 
 @contextmanager
 def submitted(client: Client, items: list[Item], previous: dict[str, str],
-              rrd_dir: Path | None) -> Iterator[Iterator[ItemResult]]:  # fmt: skip
+              rrd_dir: Path | None) -> Iterator[Iterator[ItemResult | None]]:  # fmt: skip
     """One task per item (``client.map``: one submission for all); results as they finish.
     Each future is dropped once read, so its result leaves the worker and a later worker
     death cannot make the cluster recompute it; unfinished tasks are cancelled on exit."""
@@ -178,9 +181,17 @@ def submitted(client: Client, items: list[Item], previous: dict[str, str],
     pending = dict(zip(futures, items, strict=True))
     del futures
 
-    def results() -> Iterator[ItemResult]:
-        for future in as_completed(list(pending)):
-            yield result_of(future, pending.pop(future))
+    def results() -> Iterator[ItemResult | None]:
+        # a None every TICK_S while nothing finishes, so the caller can flush finished rows
+        # within a second instead of waiting for the next item to finish
+        done = as_completed(list(pending))
+        while not done.is_empty():
+            batch = done.next_batch(block=False)
+            if not batch:
+                time.sleep(TICK_S)
+                yield None
+            for future in batch:
+                yield result_of(future, pending.pop(future))
 
     try:
         yield results()
@@ -236,7 +247,12 @@ def curate(corpus: Path, report: Path, client: Client, rrd_dir: Path | None = No
     writer, unchanged = PartWriter(parts_dir(report)), set()
     try:
         with submitted(client, items, stored_hashes(existing), rrd_dir) as results:
-            for done, result in enumerate(results, start=1):
+            done = 0
+            for result in results:
+                if result is None:
+                    writer.flush_if_due()
+                    continue
+                done += 1
                 if result.rows is None:
                     unchanged.add(result.path)
                 else:

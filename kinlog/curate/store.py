@@ -27,7 +27,7 @@ from kinlog.session.manifest import MANIFEST_NAME, load_manifest
 FLUSH_ITEMS = 32
 
 
-FLUSH_S = 2.0
+FLUSH_S = 1.0
 """Finished rows are written as a part file every FLUSH_ITEMS items or FLUSH_S seconds."""
 
 
@@ -123,12 +123,23 @@ class PartWriter:
         self.items = 0
         self.tables: list[pa.Table] = []
         self.last_flush = time.monotonic()
+        self.first_pending = self.last_flush
 
     def add(self, rows: list[dict[str, Any]]) -> None:
         """Buffer one item's rows; flush when FLUSH_ITEMS items or FLUSH_S seconds are due."""
+        if not self.pending:
+            self.first_pending = time.monotonic()
         self.pending.extend(rows)
         self.items += 1
-        if self.items >= FLUSH_ITEMS or time.monotonic() - self.last_flush >= FLUSH_S:
+        if self.items >= FLUSH_ITEMS:
+            self.flush()
+        else:
+            self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Flush when the oldest buffered item has waited FLUSH_S (a kill then loses at most
+        the items in flight and the last second's rows)."""
+        if self.pending and time.monotonic() - self.first_pending >= FLUSH_S:
             self.flush()
 
     def flush(self) -> None:
