@@ -153,6 +153,14 @@ class BlockResult(NamedTuple):
     """(n, J) float64."""
     reinitialised: np.ndarray
     """(n, J) bool."""
+    process_noise: np.ndarray
+    """(n, J) float64."""
+    recovered: np.ndarray
+    """(n, J) bool."""
+    predicted: np.ndarray
+    """(n, J) bool."""
+    bone_length: np.ndarray
+    """(n, J) float64."""
 
     @classmethod
     def empty(cls, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
@@ -179,6 +187,10 @@ class BlockResult(NamedTuple):
             velocity_variance=np.empty(per_joint),
             position_velocity_covariance=np.empty(per_joint),
             reinitialised=np.empty(per_joint, dtype=np.bool_),
+            process_noise=np.empty(per_joint),
+            recovered=np.empty(per_joint, dtype=np.bool_),
+            predicted=np.empty(per_joint, dtype=np.bool_),
+            bone_length=np.empty(per_joint),
         )
 
     @property
@@ -208,6 +220,10 @@ class BlockResult(NamedTuple):
             velocity_variance=self.velocity_variance[k],
             position_velocity_covariance=self.position_velocity_covariance[k],
             reinitialised=self.reinitialised[k],
+            process_noise=self.process_noise[k],
+            recovered=self.recovered[k],
+            predicted=self.predicted[k],
+            bone_length=self.bone_length[k],
         )
 
     def as_dict(self) -> dict[str, np.ndarray]:
@@ -227,7 +243,10 @@ class FilterState(NamedTuple):
     """What a filtered method carries from frame to frame (and block to block): per joint the
     posterior (position, velocity and the per-axis covariance entries pp, pv, vv, the same for
     the three axes), when it was last observed and whether ever, the frame clock, and the
-    ``gated`` baseline's count of consecutive frames with nothing accepted."""
+    ``gated`` baseline's count of consecutive frames with nothing accepted, and what the
+    adaptive rules learn: each joint's process noise and smoothed NIS, the frames in a row its
+    sensors agreed among themselves but not with the prediction (track recovery) and the
+    running median of its bone to its parent (skeleton-aware coasting)."""
 
     position: np.ndarray
     """(J, 3) float64, m: the posterior between frames, the prediction within one."""
@@ -247,6 +266,18 @@ class FilterState(NamedTuple):
     """(2,) int64: [1 once a frame was seen, else 0; time of the last frame, ns]."""
     rejected: np.ndarray
     """(J,) int64 frames in a row the joint was observed and the gate accepted nothing."""
+    q: np.ndarray
+    """(J,) float64 process noise q_accel of each joint's next prediction, m^2/s^3 (adaptive
+    process noise; ``q_accel`` without it)."""
+    nis: np.ndarray
+    """(J,) float64 exponentially smoothed normalised innovation squared, per axis (1 is what
+    the model expects)."""
+    disagreed: np.ndarray
+    """(J,) int64 frames in a row the joint's sensors agreed among themselves and none with the
+    prediction (track recovery)."""
+    bone_length: np.ndarray
+    """(J,) float64 running median of the distance to the parent joint, m (NaN until both
+    were fused in one frame, and for a root)."""
 
     @classmethod
     def start(cls, config: FusionConfig, n_joints: int) -> FilterState:
@@ -262,6 +293,10 @@ class FilterState(NamedTuple):
             initialised=np.zeros(n_joints, dtype=np.bool_),
             clock=np.zeros(2, dtype=np.int64),
             rejected=np.zeros(n_joints, dtype=np.int64),
+            q=np.full(n_joints, config.q_accel),
+            nis=np.ones(n_joints),
+            disagreed=np.zeros(n_joints, dtype=np.int64),
+            bone_length=np.full(n_joints, np.nan),
         )
 
     def covariances(self, constant_velocity: bool) -> np.ndarray:
@@ -283,24 +318,49 @@ class Rig(NamedTuple):
     """(S, 3) float64, m."""
     sensor_axes: np.ndarray
     """(S, 3) float64, unit viewing directions."""
+    parent: np.ndarray
+    """(J,) int64: each joint's parent in the skeleton, -1 for a root or without bones."""
+    order: np.ndarray
+    """(J,) int64: the joints, every parent before its children (skeleton-aware coasting)."""
 
     @classmethod
     def of(cls, geometry: SensorGeometry | None, n_sensors: int, n_joints: int) -> Rig:
         """The rig of ``geometry`` (checked against the method's sensors and joints); without
         one, no pairs and zero coordinates, which nothing reads (the switches are off)."""
         mirror = np.arange(n_joints, dtype=np.int64)
+        parent = np.full(n_joints, -1, dtype=np.int64)
         if geometry is None:
             zeros = np.zeros((n_sensors, 3))
-            return cls(mirror, np.zeros(4, dtype=np.int64), zeros, zeros.copy())
+            order = np.arange(n_joints, dtype=np.int64)
+            return cls(mirror, np.zeros(4, dtype=np.int64), zeros, zeros.copy(), parent, order)
         geometry.check(n_sensors, n_joints)
         left, right = geometry.left_right.T
         mirror[left], mirror[right] = right, left
+        for a, b in geometry.bones.tolist():
+            parent[b] = a
         return cls(
             mirror=mirror,
             torso=np.array(geometry.torso, dtype=np.int64),
             sensor_positions=np.array(geometry.sensor_positions, dtype=np.float64),
             sensor_axes=np.array(geometry.sensor_axes, dtype=np.float64),
+            parent=parent,
+            order=parents_first(parent),
         )
+
+
+def parents_first(parent: np.ndarray) -> np.ndarray:
+    """The joint indices ordered by depth in the tree ``parent`` (-1 a root), so every parent
+    comes before its children; `FusionError` on a cycle."""
+    depth = np.zeros(parent.shape[0], dtype=np.int64)
+    for j in range(parent.shape[0]):
+        p, steps = int(parent[j]), 0
+        while p >= 0:
+            steps += 1
+            if steps > parent.shape[0]:
+                raise FusionError("geometry bones contain a cycle")
+            p = int(parent[p])
+        depth[j] = steps
+    return np.argsort(depth, kind="stable").astype(np.int64)
 
 
 class History(NamedTuple):
@@ -320,6 +380,9 @@ class History(NamedTuple):
     """(K,) float64: the interval of the transition into each frame."""
     restarted: np.ndarray
     """(K, J) bool: the joint's chain starts afresh at this frame."""
+    q: np.ndarray
+    """(K, J) float64: the process noise of the transition out of each frame (the result's
+    ``process_noise``: per joint with adaptive process noise)."""
 
 
 class KernelParams(NamedTuple):
@@ -359,6 +422,23 @@ class KernelParams(NamedTuple):
     gated_reinit_frames: int
     confidence_weight_tracked: float
     confidence_weight_inferred: float
+    adaptive_process_noise: bool
+    """``adaptive_process_noise`` with the constant-velocity model, in the proposed method."""
+    adaptive_q_min: float
+    adaptive_q_max: float
+    adaptive_q_smoothing: float
+    adaptive_q_max_step: float
+    track_recovery: bool
+    """``track_recovery``, in the proposed method."""
+    recovery_d2: float
+    recovery_agreement_m: float
+    recovery_frames: int
+    skeleton_coasting: bool
+    """``skeleton_coasting``, in the proposed method."""
+    coast_velocity_time_s: float
+    coast_horizon_ns: int
+    """``coast_horizon_s`` in whole ns."""
+    bone_median_step_m: float
     reference: int
     """The sensor ``centre`` and ``centre_kf`` follow."""
     raw_weighting: int
@@ -372,9 +452,12 @@ def kernel_params(
     gate: float = math.nan,
     reference: int = 0,
     raw_weighting: int = 0,
+    fusion_rules: bool = False,
 ) -> KernelParams:
     """The `KernelParams` of ``config``. ``geometry``: the method has a rig, so its swap
-    correction and adaptive theta act as configured."""
+    correction and adaptive theta act as configured. ``fusion_rules``: the method is the
+    proposed one, so adaptive process noise, track recovery and skeleton-aware coasting act as
+    configured (the baselines never use them)."""
     return KernelParams(
         constant_velocity=config.motion_model == "constant_velocity",
         q_accel=float(config.q_accel),
@@ -399,6 +482,21 @@ def kernel_params(
         gated_reinit_frames=int(config.gated_reinit_frames),
         confidence_weight_tracked=float(config.confidence_weight_tracked),
         confidence_weight_inferred=float(config.confidence_weight_inferred),
+        adaptive_process_noise=fusion_rules
+        and config.adaptive_process_noise
+        and config.motion_model == "constant_velocity",
+        adaptive_q_min=float(config.adaptive_q_min),
+        adaptive_q_max=float(config.adaptive_q_max),
+        adaptive_q_smoothing=float(config.adaptive_q_smoothing),
+        adaptive_q_max_step=float(config.adaptive_q_max_step),
+        track_recovery=fusion_rules and config.track_recovery,
+        recovery_d2=float(config.recovery_d2),
+        recovery_agreement_m=float(config.recovery_agreement_m),
+        recovery_frames=int(config.recovery_frames),
+        skeleton_coasting=fusion_rules and config.skeleton_coasting,
+        coast_velocity_time_s=float(config.coast_velocity_time_s),
+        coast_horizon_ns=round(config.coast_horizon_s * 1e9),
+        bone_median_step_m=float(config.bone_median_step_m),
         reference=int(reference),
         raw_weighting=int(raw_weighting),
     )

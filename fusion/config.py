@@ -151,6 +151,79 @@ class FusionConfig:
     """Weight of an inferred observation in the ``confidence_average`` baseline, dimensionless
     (METHOD.md baselines: 0.25)."""
 
+    adaptive_process_noise: bool = True
+    """Adapt each joint's ``q_accel`` to its motion from its normalised innovation squared
+    (docs/method.md "Adaptive process noise"): after each update, NIS = ||z - x-||^2 /
+    (3 (P- + R0)), R0 the fused noise had every observation been fully likely, is smoothed
+    with ``adaptive_q_smoothing`` and q is multiplied by it (at most ``adaptive_q_max_step``
+    either way per frame) within [``adaptive_q_min``, ``adaptive_q_max``]: a joint whose
+    innovations exceed what its q predicts gets a larger q, a quiet one a smaller. On in
+    ``default`` (the shipped q_accel = 1 loses a 6 m/s sprint, 500 over-smooths nothing but
+    jitters slow motion); off in ``paper``. Constant-velocity model only."""
+
+    adaptive_q_min: float = 1.0
+    """Lower bound of the adapted q_accel, m^2/s^3. 1: the shipped fixed q, about right for
+    slow motion; lower would let a still joint's prediction lag its first movement."""
+
+    adaptive_q_max: float = 2000.0
+    """Upper bound of the adapted q_accel, m^2/s^3. 2000: sqrt(q dt) = 8 m/s of velocity change
+    per 33 ms frame, beyond a kick's or a punch's, so the bound only stops a runaway."""
+
+    adaptive_q_smoothing: float = 0.3
+    """Weight of the newest NIS in its exponential smoothing, in (0, 1]. 0.3: a time constant of
+    about 3 frames, short enough to follow the onset of a sprint within 0.1 s, long enough that
+    one noisy frame does not move q by its whole NIS."""
+
+    adaptive_q_max_step: float = 2.0
+    """Largest factor q_accel changes by in one frame, >= 1. 2: from 1 to 500 in 9 frames
+    (0.3 s), and a single outlier frame moves q by at most a factor 2."""
+
+    track_recovery: bool = True
+    """Restart a joint whose sensors agree among themselves but none with the prediction for
+    ``recovery_frames`` frames in a row (docs/method.md "Track recovery"): at least two
+    observations, each within ``recovery_agreement_m`` of their mean, and every d2 above
+    ``recovery_d2``. The filter's own scores cannot bring such a joint back (every observation
+    gets the floored likelihood, the update barely moves it). On in ``default``; off in
+    ``paper``."""
+
+    recovery_d2: float = 25.0
+    """d2 above which an observation disagrees with the prediction for track recovery. 25: the
+    3-dof chi-square tail beyond it is 1.6e-5, and its likelihood exp(-12.5) = 4e-6 is near
+    the floor l_min, where the likelihood noise no longer tells observations apart."""
+
+    recovery_agreement_m: float = 0.1
+    """Largest distance of an observation from the mean of the joint's observations for the
+    sensors to agree among themselves, m. 0.1: three times Kinect joint noise (3 cm) plus
+    calibration error, below the 0.3-0.6 m of a mislabelled or mistracked joint."""
+
+    recovery_frames: int = 3
+    """Frames in a row of agreement among the sensors against the prediction before the joint
+    restarts. 3 (0.1 s at 30 Hz): one or two frames happen at the onset of a fast movement,
+    which adaptive process noise catches up with; three mean the track is lost."""
+
+    skeleton_coasting: bool = True
+    """Keep an unobserved joint to the body (docs/method.md "Skeleton-aware coasting"): its
+    velocity decays with time constant ``coast_velocity_time_s``, it is put at the running
+    median of its bone length from its parent, and past ``coast_horizon_s`` without an
+    observation its estimate is NaN (not tracked) instead of extrapolated. Needs the rig's
+    bones for the bone length (`fusion.SensorGeometry.bones`); the decay and the horizon act
+    without. On in ``default``; off in ``paper``."""
+
+    coast_velocity_time_s: float = 0.1
+    """Time constant of the velocity decay of an unobserved joint, s: v *= exp(-dt / this)
+    per frame. 0.1: a hand that drops out stops within about 0.3 s instead of flying off at
+    its last speed; a limb seldom keeps one velocity longer."""
+
+    coast_horizon_s: float = 0.3
+    """Longest time an unobserved joint is predicted, s; beyond it its estimate is NaN.
+    0.3: with the decay the prediction moves at most v 0.1 s from where it was lost, and a
+    limb turns around within about this."""
+
+    bone_median_step_m: float = 0.002
+    """Step of the online (stochastic-approximation) median of a bone's length, m per frame in
+    which both its joints were fused: the estimate moves this far towards each new length. 2 mm:
+    it follows a 10 cm error in 50 frames (under 2 s) and jitters by about the step."""
+
     def __post_init__(self) -> None:
         for name, hint in _FIELD_TYPES.items():
             object.__setattr__(self, name, _checked_type(name, hint, getattr(self, name)))
@@ -233,6 +306,15 @@ _POSITIVE = (
     "gated_q_accel",
     "gated_q_position",
     "confidence_weight_tracked",
+    "adaptive_q_min",
+    "adaptive_q_max",
+    "adaptive_q_max_step",
+    "recovery_d2",
+    "recovery_agreement_m",
+    "recovery_frames",
+    "coast_velocity_time_s",
+    "coast_horizon_s",
+    "bone_median_step_m",
 )
 
 
@@ -254,6 +336,12 @@ def _check_ranges(config: FusionConfig) -> None:
         raise FusionError(
             f"fusion config 'gate_probability' must be in (0, 1), not {config.gate_probability!r}"
         )
+    if not 0 < config.adaptive_q_smoothing <= 1:
+        raise FusionError("fusion config 'adaptive_q_smoothing' must be in (0, 1]")
+    if config.adaptive_q_max_step < 1:
+        raise FusionError("fusion config 'adaptive_q_max_step' must be >= 1")
+    if config.adaptive_q_min > config.adaptive_q_max:
+        raise FusionError("fusion config 'adaptive_q_min' must not exceed 'adaptive_q_max'")
     for name in _NON_NEGATIVE:
         if getattr(config, name) < 0:
             raise FusionError(f"fusion config {name!r} must be >= 0, not {getattr(config, name)!r}")
@@ -272,6 +360,9 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "inferred_gain": 4.0,
                 "swap_correction": True,
                 "adaptive_theta": True,
+                "adaptive_process_noise": True,
+                "track_recovery": True,
+                "skeleton_coasting": True,
             }
         ),
         "paper": MappingProxyType(
@@ -281,6 +372,9 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "inferred_gain": 1.0,
                 "swap_correction": False,
                 "adaptive_theta": False,
+                "adaptive_process_noise": False,
+                "track_recovery": False,
+                "skeleton_coasting": False,
             }
         ),
     }

@@ -35,5 +35,5 @@ class FusionStep(KernelMethod):
         geometry: SensorGeometry | None = None,
     ) -> None:
         rig = Rig.of(geometry, n_sensors, n_joints)
-        params = kernel_params(config, geometry=geometry is not None)
+        params = kernel_params(config, geometry=geometry is not None, fusion_rules=True)
         super().__init__(config, n_sensors, n_joints, "run_fusion", params, rig)

@@ -3,6 +3,7 @@ vote threshold need beyond the frames (METHOD.md "Left/right swaps and the vote 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,8 +37,15 @@ class SensorGeometry:
     sensor_axes: np.ndarray
     """(S, 3) float: each sensor's viewing direction in the global frame (its optical axis, the
     direction of increasing depth), stored normalised."""
+    bones: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    """(B, 2) int: the skeleton's bones as (parent, child) joint indices, each joint the child
+    of at most one bone; what skeleton-aware coasting keeps a predicted joint to. Empty (the
+    default): no coasting to the body."""
 
     def __post_init__(self) -> None:
+        bones = np.array(self.bones, dtype=np.int64).reshape(-1, 2)
+        if len(set(bones[:, 1].tolist())) != len(bones):
+            raise FusionError("geometry bones must give each joint at most one parent")
         pairs = np.array(self.left_right, dtype=np.int64).reshape(-1, 2)
         torso = np.array(self.torso, dtype=np.int64)
         positions = np.array(self.sensor_positions, dtype=np.float64)
@@ -59,6 +67,7 @@ class SensorGeometry:
             ("torso", torso),
             ("sensor_positions", positions),
             ("sensor_axes", axes / length),
+            ("bones", bones),
         ):
             object.__setattr__(self, name, _frozen(value))
 
@@ -69,6 +78,7 @@ class SensorGeometry:
             raise FusionError(
                 f"geometry has {len(self.sensor_positions)} sensors, the method {n_sensors}"
             )
-        for name, indices in (("left_right", self.left_right), ("torso", self.torso)):
+        named = (("left_right", self.left_right), ("torso", self.torso), ("bones", self.bones))
+        for name, indices in named:
             if indices.size and not (indices.min() >= 0 and indices.max() < n_joints):
                 raise FusionError(f"geometry {name} indices must be in 0..{n_joints - 1}")

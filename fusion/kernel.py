@@ -86,9 +86,10 @@ def predict(state: FilterState, j: int, dt: float, cfg: KernelParams) -> None:
 
     Constant velocity, per axis F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]:
     p += dt v; pp += 2 dt pv + dt^2 vv + q dt^3/3; pv += dt vv + q dt^2/2; vv += q dt.
-    Position model: F = 1, Q = q_position dt: pp += q_position dt."""
+    Position model: F = 1, Q = q_position dt: pp += q_position dt. With adaptive process noise
+    q is the joint's own (``state.q``), else ``q_accel``."""
     if cfg.constant_velocity:
-        q = cfg.q_accel
+        q = state.q[j] if cfg.adaptive_process_noise else cfg.q_accel
         for a in range(3):
             state.position[j, a] += dt * state.velocity[j, a]
         pp, pv, vv = state.pp[j], state.pv[j], state.vv[j]
@@ -151,6 +152,100 @@ def publish_estimate(
     out.position_variance[o, j] = state.pp[j] if known else NAN
     out.velocity_variance[o, j] = state.vv[j] if has_velocity else NAN
     out.position_velocity_covariance[o, j] = state.pv[j] if has_velocity else NAN
+
+
+@equation
+def configured_q(cfg: KernelParams) -> float:
+    """The fixed process noise of the model: ``q_accel`` (constant velocity) or
+    ``q_position``."""
+    return cfg.q_accel if cfg.constant_velocity else cfg.q_position
+
+
+# ---------------------------------------------------------------------------------------------
+# Adaptive process noise, track recovery, skeleton-aware coasting (docs/method.md).
+
+
+@equation
+def adapt_process_noise(
+    state: FilterState, j: int, innovation: np.ndarray, predicted_pp: float,
+    nominal_information: float, cfg: KernelParams,
+) -> None:  # fmt: skip
+    """After an update: NIS = ||y||^2 / (3 (P-_pos + R0)), y the innovation, R0 = 1 /
+    ``nominal_information`` the fused noise had every observation been fully likely; smoothed,
+    nis = (1 - a) nis + a NIS; q *= clip(nis, 1 / step, step), within [q_min, q_max]."""
+    y2 = innovation[0] ** 2 + innovation[1] ** 2 + innovation[2] ** 2
+    nis = y2 / (3.0 * (predicted_pp + 1.0 / nominal_information))
+    alpha = cfg.adaptive_q_smoothing
+    state.nis[j] = (1.0 - alpha) * state.nis[j] + alpha * nis
+    step = cfg.adaptive_q_max_step
+    factor = min(max(state.nis[j], 1.0 / step), step)
+    state.q[j] = min(max(state.q[j] * factor, cfg.adaptive_q_min), cfg.adaptive_q_max)
+
+
+@equation
+def sensors_disagree(
+    z: np.ndarray, observed: np.ndarray, d2: np.ndarray, j: int, cfg: KernelParams
+) -> bool:
+    """Track recovery's test of one frame: joint ``j`` has at least two observations, each
+    within ``recovery_agreement_m`` of their mean, and every one's d2 (against the prediction)
+    above ``recovery_d2``."""
+    count = 0
+    mean_x = mean_y = mean_z = 0.0
+    for s in range(observed.shape[0]):
+        if observed[s, j]:
+            if not d2[s, j] > cfg.recovery_d2:
+                return False
+            count += 1
+            mean_x += z[s, j, 0]
+            mean_y += z[s, j, 1]
+            mean_z += z[s, j, 2]
+    if count < 2:
+        return False
+    mean_x, mean_y, mean_z = mean_x / count, mean_y / count, mean_z / count
+    limit = cfg.recovery_agreement_m * cfg.recovery_agreement_m
+    for s in range(observed.shape[0]):
+        if observed[s, j]:
+            dx, dy, dz = z[s, j, 0] - mean_x, z[s, j, 1] - mean_y, z[s, j, 2] - mean_z
+            if dx * dx + dy * dy + dz * dz > limit:
+                return False
+    return True
+
+
+@equation
+def learn_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> None:
+    """The online median of joint ``j``'s bone: the first length as it is, then a step of
+    ``bone_median_step_m`` towards each new one (stochastic approximation of the median)."""
+    if not math.isfinite(state.bone_length[j]):
+        state.bone_length[j] = length
+    elif length > state.bone_length[j]:
+        state.bone_length[j] += cfg.bone_median_step_m
+    elif length < state.bone_length[j]:
+        state.bone_length[j] -= cfg.bone_median_step_m
+
+
+@equation
+def coast(state: FilterState, j: int, parent: int, dt: float, cfg: KernelParams) -> None:
+    """An unobserved joint kept to the body: velocity (and its covariance) decayed by
+    f = exp(-dt / coast_velocity_time_s), v *= f, pv *= f, vv *= f^2 (the linear map
+    diag(1, f) of the state); then, with a parent and a learned bone length L, the position
+    put at distance L from the parent's estimate along the predicted direction."""
+    if cfg.constant_velocity:
+        f = math.exp(-dt / cfg.coast_velocity_time_s)
+        for a in range(3):
+            state.velocity[j, a] *= f
+        state.pv[j] *= f
+        state.vv[j] *= f * f
+    if parent < 0 or not state.initialised[parent] or not math.isfinite(state.bone_length[j]):
+        return
+    dx = state.position[j, 0] - state.position[parent, 0]
+    dy = state.position[j, 1] - state.position[parent, 1]
+    dz = state.position[j, 2] - state.position[parent, 2]
+    distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if distance > 0.0:
+        scale = state.bone_length[j] / distance
+        state.position[j, 0] = state.position[parent, 0] + dx * scale
+        state.position[j, 1] = state.position[parent, 1] + dy * scale
+        state.position[j, 2] = state.position[parent, 2] + dz * scale
 
 
 @equation
@@ -473,8 +568,64 @@ def fusion_frame(
         for a in range(3):
             out.fused_measurement[o, j, a] = weighted_sum[a] * fused_noise
 
-        # 9. Update with the fused measurement; restart a due joint there.
-        correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
+        # 9a. Track recovery: sensors agreeing among themselves, none with the prediction, for
+        # recovery_frames frames in a row: restart there.
+        recovering = False
+        if cfg.track_recovery and seen and not due:
+            if sensors_disagree(z, observed, out.d2[o], j, cfg):
+                state.disagreed[j] += 1
+            else:
+                state.disagreed[j] = 0
+            recovering = state.disagreed[j] >= cfg.recovery_frames
+        if recovering or due:
+            state.disagreed[j] = 0
+        out.recovered[o, j] = recovering
+        out.reinitialised[o, j] = due or recovering
+
+        # 9. Update with the fused measurement; restart a due (or recovering) joint there.
+        predicted_pp = state.pp[j]
+        correct(state, j, seen, due or recovering, information, weighted_sum, out, o, cfg)
+
+        # 9b. Adaptive process noise from the normalised innovation squared.
+        if cfg.adaptive_process_noise and seen and not (due or recovering):
+            nominal = 0.0
+            for s in range(n_sensors):
+                if observed[s, j]:
+                    nominal += 1.0 / inferred_noise(cfg.r0, tracking[s, j], cfg)
+            adapt_process_noise(state, j, out.innovation[o, j], predicted_pp, nominal, cfg)
+        out.process_noise[o, j] = state.q[j] if cfg.adaptive_process_noise else configured_q(cfg)
+        out.predicted[o, j] = state.initialised[j] and not seen
+
+    # 10. Skeleton-aware coasting, parents first: learn the bones of the joints fused now,
+    # keep the unobserved ones to the body, and drop those past the horizon.
+    if cfg.skeleton_coasting:
+        for i in range(n_joints):
+            j = rig.order[i]
+            parent = rig.parent[j]
+            out.bone_length[o, j] = NAN
+            if parent < 0:
+                pass
+            elif math.isfinite(out.fused_measurement[o, j, 0]) and math.isfinite(
+                out.fused_measurement[o, parent, 0]
+            ):
+                length = math.sqrt(
+                    squared_distance(out.fused_measurement[o, j], out.fused_measurement[o, parent])
+                )
+                learn_bone(state, j, length, cfg)
+            out.bone_length[o, j] = state.bone_length[j]
+            if not out.predicted[o, j]:
+                continue
+            coast(state, j, parent, dt, cfg)
+            publish_estimate(state, j, out, o, cfg)
+            if state.last_seen_ns[j] < t_ns - cfg.coast_horizon_ns:
+                out.predicted[o, j] = False
+                for a in range(3):
+                    out.position[o, j, a] = out.velocity[o, j, a] = NAN
+                out.position_variance[o, j] = out.velocity_variance[o, j] = NAN
+                out.position_velocity_covariance[o, j] = NAN
+    else:
+        for j in range(n_joints):
+            out.bone_length[o, j] = NAN
 
 
 @equation
@@ -522,6 +673,8 @@ def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
             out.vote[o, s, j] = 0
     for j in range(n_joints):
         out.fast[o, j] = False
+        out.recovered[o, j] = out.predicted[o, j] = False
+        out.process_noise[o, j] = out.bone_length[o, j] = NAN
 
 
 @njit(cache=True)
@@ -605,6 +758,8 @@ def centre_kf_block(
                 out.fused_measurement[o, j, a] = z
                 weighted_sum[a] = z * information if seen else 0.0
             correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
+            out.process_noise[o, j] = configured_q(cfg)
+            out.predicted[o, j] = state.initialised[j] and not seen
 
 
 @njit(cache=True)
@@ -676,6 +831,8 @@ def gated_block(
                 out.fused_measurement[o, j, a] = fused
             out.fused_noise[o, j] = cfg.r0 / count if count > 0 else NAN
             correct(state, j, count > 0, restarting, information, weighted_sum, out, o, cfg)
+            out.process_noise[o, j] = configured_q(cfg)
+            out.predicted[o, j] = state.initialised[j] and count == 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -769,18 +926,24 @@ def run_gated(
 
 
 @njit(cache=True)
-def rts_smooth(history: History, constant_velocity: bool, q: float) -> None:
+def rts_smooth(history: History, constant_velocity: bool) -> None:
     """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
     velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:
     with P-_{k+1} = F P_k F^T + Q over dt_{k+1} and C = P_k F^T (P-_{k+1})^-1,
     x_k += C (xs_{k+1} - F x_k) and P_k += C (Ps_{k+1} - P-_{k+1}) C^T, for the joints whose
-    frame k has an estimate and whose frame k+1 did not restart (a restart breaks the chain)."""
+    frame k has an estimate and whose frame k+1 did not restart (a restart breaks the chain)
+    and has one. q is ``history.q[k, j]``, the joint's process noise out of frame k."""
     n_frames, n_joints = history.pp.shape
     for k in range(n_frames - 2, -1, -1):
         dt = history.dt_s[k + 1]
         for j in range(n_joints):
-            if history.restarted[k + 1, j] or not math.isfinite(history.pp[k, j]):
+            if (
+                history.restarted[k + 1, j]
+                or not math.isfinite(history.pp[k, j])
+                or not math.isfinite(history.pp[k + 1, j])
+            ):
                 continue
+            q = history.q[k, j]
             if not constant_velocity:  # F = 1, Q = q dt: all scalars
                 p = history.pp[k, j]
                 ahead_variance = p + q * dt

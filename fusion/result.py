@@ -65,3 +65,18 @@ class StepResult:
     reinitialised: np.ndarray
     """(J,) bool: the joint was (re)initialised from this frame's observations (first sighting,
     or unseen longer than ``reinit_after_s``)."""
+    process_noise: np.ndarray
+    """(J,) process noise q_accel the joint's next prediction uses, m^2/s^3: adapted from its
+    innovations with ``adaptive_process_noise``, else the configured one (``q_accel``, or
+    ``q_position`` in m^2/s with the position model); NaN for the raw baselines."""
+    recovered: np.ndarray
+    """(J,) bool: track recovery restarted the joint at this frame (its sensors agreed among
+    themselves and not with the prediction for ``recovery_frames`` frames); such a frame is also
+    ``reinitialised``."""
+    predicted: np.ndarray
+    """(J,) bool: the joint has no observation this frame and its estimate is a prediction
+    within ``coast_horizon_s`` of its last observation (skeleton-aware coasting; past the
+    horizon the estimate is NaN). Without coasting: any estimate without an observation."""
+    bone_length: np.ndarray
+    """(J,) running median of the joint's distance to its parent, m (skeleton-aware coasting;
+    NaN for a root, before it is learned, and without coasting)."""

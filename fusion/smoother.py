@@ -66,6 +66,7 @@ _KEPT = (
     "position_velocity_covariance",
     "velocity_variance",
     "reinitialised",
+    "process_noise",
 )
 """The fields of a result the backward pass needs."""
 
@@ -110,10 +111,10 @@ class ForwardHistory:
             vv=kept["velocity_variance"],
             dt_s=kept["dt_s"].astype(np.float64),
             restarted=kept["reinitialised"].astype(np.bool_),
+            q=np.ascontiguousarray(kept["process_noise"], dtype=np.float64),
         )
         constant_velocity = self.config.motion_model == "constant_velocity"
-        q = self.config.q_accel if constant_velocity else self.config.q_position
-        compiled_kernel("rts_smooth")(history, constant_velocity, q)
+        compiled_kernel("rts_smooth")(history, constant_velocity)
         return SmoothedTrack(
             t_ns=kept["t_ns"].astype(np.int64),
             position=history.position,

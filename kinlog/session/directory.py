@@ -298,6 +298,7 @@ class Session:
             np.array(self.skeleton.torso),
             np.array(positions),
             np.array(axes),
+            np.array(self.skeleton.bones, dtype=np.int64).reshape(-1, 2),
         )
 
     def floor(self) -> Floor | None:

@@ -145,7 +145,12 @@ def follow(config: FusionConfig, n_moving: int = 12) -> tuple[list[float], float
 
 def test_fast_motion_seen_by_four_of_five_is_followed_without_lag():
     lags, stuck_over_mover = follow(DEFAULT)
-    paper_lags, _ = follow(dataclasses.replace(DEFAULT, consensus_scoring=False))
+    # the rule alone: without consensus scoring, and without the rules that would bring the
+    # lost joint back (track recovery, tested below) or follow it faster (adaptive q)
+    without = dataclasses.replace(
+        DEFAULT, consensus_scoring=False, track_recovery=False, adaptive_process_noise=False
+    )
+    paper_lags, _ = follow(without)
     assert max(lags) < 0.05  # never more than one frame's travel (6.7 cm) behind
     assert lags[-1] < 0.01  # within 1 cm of the four after 12 frames (0.4 s)
     assert stuck_over_mover > 1000
