@@ -59,6 +59,15 @@ class FilterpyReference:
         self._last_t_ns: int | None = None
         self._swaps = geometry is not None and config.swap_correction
         self._adaptive = geometry is not None and config.adaptive_theta
+        self._adaptive_q = config.adaptive_process_noise and self._constant_velocity
+        self._q = [config.q_accel] * n_joints
+        """Each joint's own q_accel (adaptive process noise)."""
+        self._nis = [1.0] * n_joints
+        self._disagreed = [0] * n_joints
+        self._bone: list[float | None] = [None] * n_joints
+        self._parent: dict[int, int] = {}
+        if geometry is not None:
+            self._parent = {int(child): int(parent) for parent, child in geometry.bones}
         self._partner: dict[int, int] = {}
         """Each paired joint's left/right counterpart."""
         for left, right in [] if geometry is None else geometry.left_right.tolist():
@@ -72,12 +81,11 @@ class FilterpyReference:
             kf.H[axis, axis * dim_x // 3] = 1.0
         return kf
 
-    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _transition(self, dt: float, joint: int) -> tuple[np.ndarray, np.ndarray]:
         if self._constant_velocity:
             F = np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
-            Q = Q_continuous_white_noise(
-                dim=2, dt=dt, spectral_density=self.config.q_accel, block_size=3
-            )
+            q = self._q[joint] if self._adaptive_q else self.config.q_accel
+            Q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=q, block_size=3)
             return F, Q
         return np.eye(3), np.eye(3) * self.config.q_position * dt
 
@@ -90,10 +98,10 @@ class FilterpyReference:
     def step(self, group: FrameGroup) -> StepResult:
         """Fuse one frame group joint by joint."""
         dt = self._interval(group.t_ns)
-        F, Q = self._transition(dt)
         result = _empty_result(group.t_ns, dt, self.n_sensors, self.n_joints)
         previous = [(kf.H @ kf.x).ravel() for kf in self.filters]
-        for kf in self.filters:
+        for joint, kf in enumerate(self.filters):
+            F, Q = self._transition(dt, joint)
             kf.predict(F=F, Q=Q)
         if self._swaps:
             fresh = [self._fresh(joint, group.t_ns) for joint in range(self.n_joints)]
@@ -102,7 +110,59 @@ class FilterpyReference:
             group = self._relabelled(group, result.swapped)
         for joint in range(self.n_joints):
             self._step_joint(joint, group, previous[joint], result)
+        if self.config.skeleton_coasting:
+            for joint in sorted(range(self.n_joints), key=self._depth):
+                self._coast(joint, group.t_ns, dt, result)
         return result
+
+    def _depth(self, joint: int) -> int:
+        """How many bones lie between ``joint`` and its root."""
+        parent = self._parent.get(joint)
+        return 0 if parent is None else 1 + self._depth(parent)
+
+    def _coast(self, joint: int, t_ns: int, dt: float, result: StepResult) -> None:
+        """Skeleton-aware coasting of one joint: learn its bone's median when it and its
+        parent were both fused; an unobserved one decays its velocity, D = diag(1, f) per axis
+        on x and P, is put at the bone length from its parent, and is dropped past the
+        horizon."""
+        parent = self._parent.get(joint)
+        if parent is not None:
+            z, zp = result.fused_measurement[joint], result.fused_measurement[parent]
+            if np.isfinite(z).all() and np.isfinite(zp).all():
+                length = float(np.linalg.norm(z - zp))
+                bone = self._bone[joint]
+                step = self.config.bone_median_step_m
+                if bone is None:
+                    self._bone[joint] = length
+                else:
+                    self._bone[joint] = bone + step * float(np.sign(length - bone))
+        bone = self._bone[joint]
+        result.bone_length[joint] = math.nan if bone is None else bone
+        if not result.predicted[joint]:
+            return
+        kf = self.filters[joint]
+        if self._constant_velocity:
+            f = math.exp(-dt / self.config.coast_velocity_time_s)
+            D = np.kron(np.eye(3), np.diag([1.0, f]))
+            kf.x = D @ kf.x
+            kf.P = D @ kf.P @ D.T
+        if parent is not None and bone is not None and self._last_seen_ns[parent] is not None:
+            origin = self._predicted(parent)
+            offset = self._predicted(joint) - origin
+            distance = float(np.linalg.norm(offset))
+            if distance > 0:
+                placed = origin + offset * (bone / distance)
+                stride = 2 if self._constant_velocity else 1
+                kf.x[0::stride, 0] = placed
+        self._record_state(kf, joint, result)
+        last = self._last_seen_ns[joint]
+        if last is not None and (t_ns - last) / 1e9 > self.config.coast_horizon_s:
+            result.predicted[joint] = False
+            for name in (
+                "position", "velocity", "position_variance", "velocity_variance",
+                "position_velocity_covariance",
+            ):  # fmt: skip
+                getattr(result, name)[joint] = math.nan
 
     def _fresh(self, joint: int, t_ns: int) -> bool:
         """The joint was observed within reinit_after_s: its prediction can be scored against."""
@@ -204,17 +264,67 @@ class FilterpyReference:
                 result.fast[joint] = self._score(kf, observations, previous)
             z, R = self._fuse(observations)
             result.fused_measurement[joint], result.fused_noise[joint] = z, R
-            result.reinitialised[joint] = due
-            if due:
+            recovering = not due and self.config.track_recovery and self._recovering(
+                joint, observations
+            )
+            if due or recovering:
+                self._disagreed[joint] = 0
+            result.reinitialised[joint] = due or recovering
+            result.recovered[joint] = recovering
+            if due or recovering:
                 self._restart(kf, z)
             else:
+                prior = kf.P.copy()
                 kf.update(z, R=R * np.eye(3))
                 result.innovation[joint] = kf.y.ravel()
+                if self._adaptive_q:
+                    self._adapt(joint, kf.y.ravel(), prior, observations)
+        result.process_noise[joint] = (
+            self._q[joint]
+            if self._adaptive_q
+            else (self.config.q_accel if self._constant_velocity else self.config.q_position)
+        )
+        result.predicted[joint] = self._last_seen_ns[joint] is not None and not observations
         for o in observations:
             for name in ("d2", "likelihood", "likelihood_noise", "theta", "vote", "noise"):
                 getattr(result, name)[o.sensor, joint] = getattr(o, name)
         if self._last_seen_ns[joint] is not None:
             self._record_state(kf, joint, result)
+
+    def _recovering(self, joint: int, observations: list[_Observation]) -> bool:
+        """Track recovery: count the frames in a row in which at least two observations lie
+        within recovery_agreement_m of their mean and all beyond recovery_d2 of the
+        prediction; True when the count reaches recovery_frames."""
+        config = self.config
+        mean = np.mean([o.z for o in observations], axis=0)
+        agree = len(observations) >= 2 and all(
+            float(np.linalg.norm(o.z - mean)) <= config.recovery_agreement_m for o in observations
+        )
+        if agree and all(o.d2 > config.recovery_d2 for o in observations):
+            self._disagreed[joint] += 1
+        else:
+            self._disagreed[joint] = 0
+        return self._disagreed[joint] >= config.recovery_frames
+
+    def _adapt(
+        self, joint: int, y: np.ndarray, prior: np.ndarray, observations: list[_Observation]
+    ) -> None:
+        """Adaptive process noise: NIS of the innovation under H P- H^T + R0 I (R0 the fused
+        noise of fully likely observations), smoothed, then q times it, bounded."""
+        config = self.config
+        kf = self.filters[joint]
+        r_nominal = 1.0 / sum(
+            1.0 / (config.r0 * (config.inferred_gain if o.inferred else 1.0))
+            for o in observations
+        )
+        S = kf.H @ prior @ kf.H.T + r_nominal * np.eye(3)
+        nis = float(y @ np.linalg.solve(S, y)) / 3
+        a = config.adaptive_q_smoothing
+        self._nis[joint] = (1 - a) * self._nis[joint] + a * nis
+        step = config.adaptive_q_max_step
+        factor = float(np.clip(self._nis[joint], 1 / step, step))
+        q = float(np.clip(self._q[joint] * factor, config.adaptive_q_min, config.adaptive_q_max))
+        self._q[joint] = q
 
     def _unscored(self, observations: list[_Observation]) -> None:
         """A (re)initialised joint has no prediction to score against: noise r0 (times the
@@ -314,4 +424,8 @@ def _empty_result(t_ns: int, dt: float, n_sensors: int, n_joints: int) -> StepRe
         velocity_variance=nan(n_joints),
         position_velocity_covariance=nan(n_joints),
         reinitialised=np.zeros(n_joints, dtype=bool),
+        process_noise=nan(n_joints),
+        recovered=np.zeros(n_joints, dtype=bool),
+        predicted=np.zeros(n_joints, dtype=bool),
+        bone_length=nan(n_joints),
     )

@@ -119,14 +119,23 @@ TORSO = np.array([3, 4, 9, 10])
 MIRROR = np.array([0, 1, 2, 4, 3, 6, 5, 8, 7, 10, 9, 12, 11, 14, 13])
 """The label each joint gets in a view from behind."""
 CENTRE = np.array([0.0, 0.0, 3.0])
+BONES = np.array(
+    [[0, 1], [1, 2], [1, 3], [1, 4], [3, 5], [4, 6], [5, 7], [6, 8], [0, 9], [0, 10],
+     [9, 11], [10, 12], [11, 13], [12, 14]]
+)  # fmt: skip
+"""(parent, child) of `BODY`'s bones."""
 
 
-def arc_rig(n_sensors: int = 5, radius: float = 3.0) -> SensorGeometry:
+def arc_rig(
+    n_sensors: int = 5, radius: float = 3.0, bones: np.ndarray | None = None
+) -> SensorGeometry:
     """Sensors spread evenly on a half circle of ``radius`` around `CENTRE`, each facing it,
     the middle one at the origin looking along +z (the paper's rig: 5 sensors over 180 deg)."""
     angles = np.radians(np.linspace(-90.0, 90.0, n_sensors))
     outward = np.stack([np.sin(angles), np.zeros(n_sensors), -np.cos(angles)], axis=1)
-    return SensorGeometry(LEFT_RIGHT, TORSO, CENTRE + radius * outward, -outward)
+    if bones is None:
+        return SensorGeometry(LEFT_RIGHT, TORSO, CENTRE + radius * outward, -outward)
+    return SensorGeometry(LEFT_RIGHT, TORSO, CENTRE + radius * outward, -outward, bones)
 
 
 def pose(yaw: float, limbs: np.ndarray = BODY, at: np.ndarray = CENTRE) -> np.ndarray:
@@ -161,11 +170,14 @@ class RigScene:
     1.2 Hz, so fast joints occur); sensors add 1 cm noise plus depth noise growing with distance,
     now and then a 0.4 m outlier; entries drop out, are inferred or NOT_TRACKED, and now and then
     a sensor sees none of the paired joints (so only the facing can decide its labelling);
-    timestamps skip frames and jitter."""
+    timestamps skip frames and jitter. With ``hide_limbs``, the rig knows `BONES` and the left
+    wrists drop out of every sensor now and then (frames 20-29 and 50-69), so
+    skeleton-aware coasting has work within and past its horizon."""
 
-    def __init__(self, seed: int, n_sensors: int = 5) -> None:
+    def __init__(self, seed: int, n_sensors: int = 5, hide_limbs: bool = False) -> None:
         self.rng = np.random.default_rng(seed)
-        self.geometry = arc_rig(n_sensors)
+        self.hide_limbs = hide_limbs
+        self.geometry = arc_rig(n_sensors, bones=BONES if hide_limbs else None)
         self.phase = self.rng.uniform(0, 2 * np.pi, size=(len(BODY), 1))
         self.swing = self.rng.uniform(0.0, 0.15, size=(len(BODY), 3))
         self.yaw = self.rng.uniform(-np.pi, np.pi)
@@ -191,6 +203,8 @@ class RigScene:
             positions[rng.random(shape) < 0.02] += 0.4
             valid = rng.random(shape) > 0.1
             valid[np.ix_(rng.random(shape[0]) < 0.05, LEFT_RIGHT.ravel())] = False
+            if self.hide_limbs and (20 <= frame < 30 or 50 <= frame < 70):
+                valid[:, [7, 8]] = False
             positions[~valid] = np.nan
             states = rng.choice([0, 1, 2], size=shape, p=[0.03, 0.2, 0.77]).astype(np.uint8)
             yield FrameGroup(t_ns, positions, states, valid)

@@ -29,6 +29,24 @@ CONFIGS = {
     "cv_no_consensus": dataclasses.replace(
         FusionConfig.preset("default"), consensus_scoring=False, q_accel=4.0
     ),
+    # the new rules one at a time, with constants that make them act often
+    "adaptive_only": dataclasses.replace(
+        FusionConfig.preset("default"),
+        track_recovery=False,
+        skeleton_coasting=False,
+        adaptive_q_min=0.2,
+        adaptive_q_max_step=3.0,
+    ),
+    "recovery_only": dataclasses.replace(
+        FusionConfig.preset("paper"), track_recovery=True, recovery_d2=9.0,
+        recovery_agreement_m=0.3, recovery_frames=2,
+    ),  # fmt: skip
+    "coasting_only": dataclasses.replace(
+        FusionConfig.preset("default"),
+        adaptive_process_noise=False,
+        track_recovery=False,
+        coast_horizon_s=0.1,
+    ),
 }
 
 
@@ -57,6 +75,7 @@ def test_engine_matches_filterpy_reference(name, seed):
     engine = FusionStep(config, n_sensors, n_joints)
     reference = FilterpyReference(config, n_sensors, n_joints)
     seen = {"fast": 0, "discontinuous": 0, "reinitialised": 0, "inferred": 0}
+    new = {"recovered": 0, "predicted": 0, "dropped": 0, "q_moved": 0}
     for frame, group in enumerate(Scene(seed, n_sensors, n_joints).frames(n_frames)):
         nudge_off_threshold(group, engine.state.position, config.theta_f)
         expected = reference.step(group)
@@ -67,7 +86,19 @@ def test_engine_matches_filterpy_reference(name, seed):
         seen["discontinuous"] += int((voted & ((result.vote == 1) != result.fast)).sum())
         seen["reinitialised"] += int(result.reinitialised.sum())
         seen["inferred"] += int((group.tracking_state == 1).sum())
+        new["recovered"] += int(result.recovered.sum())
+        new["predicted"] += int(result.predicted.sum())
+        unseen = ~np.isfinite(result.fused_measurement[:, 0])
+        new["dropped"] += int((unseen & ~np.isfinite(result.position[:, 0])).sum())
+        q = result.process_noise[np.isfinite(result.process_noise)]
+        new["q_moved"] += int((q != config.q_accel).sum())
     # the scene exercised every rule, not just the quiet path
+    if config.adaptive_process_noise and config.motion_model == "constant_velocity":
+        assert new["q_moved"] > 100
+    if name == "recovery_only":  # default's constants seldom fire on this scene
+        assert new["recovered"] > 0
+    if config.skeleton_coasting:
+        assert new["predicted"] > 0 and new["dropped"] > 0
     assert seen["fast"] > 20
     assert seen["discontinuous"] > 20
     assert seen["reinitialised"] > n_joints
@@ -83,6 +114,32 @@ RIG_CONFIGS = {
         FusionConfig.preset("paper"), swap_correction=True, adaptive_theta=True, l_min=1e-3
     ),
 }
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed):
+    """Skeleton-aware coasting with the rig's bones: both wrists drop out of every
+    sensor, within and past the horizon; the bone medians, the decayed velocities, the
+    positions put at bone length and the dropped estimates match the reference."""
+    config = FusionConfig.preset("default")
+    scene = RigScene(seed, hide_limbs=True)
+    n_sensors, n_joints = scene.geometry.sensor_positions.shape[0], 15
+    engine = FusionStep(config, n_sensors, n_joints, scene.geometry)
+    reference = FilterpyReference(config, n_sensors, n_joints, scene.geometry)
+    placed = dropped = 0
+    for frame, group in enumerate(scene.frames(90)):
+        expected = reference.step(group)
+        result = engine.step(group)
+        assert_same(result, expected, frame)
+        for joint, parent in ((7, 5), (8, 6)):
+            if result.predicted[joint]:
+                distance = np.linalg.norm(result.position[joint] - result.position[parent])
+                assert distance == pytest.approx(result.bone_length[joint], rel=1e-9)
+                placed += 1
+            elif np.isnan(result.fused_measurement[joint]).all():  # unseen past the horizon
+                assert np.isnan(result.position[joint]).all()
+                dropped += 1
+    assert placed > 10 and dropped > 10, (placed, dropped)
 
 
 @pytest.mark.parametrize("seed", [4, 5])
