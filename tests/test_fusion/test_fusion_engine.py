@@ -14,6 +14,7 @@ from fusion import (
     FusionConfig,
     FusionError,
     FusionStep,
+    SensorGeometry,
     StepResult,
     TrackingState,
 )
@@ -188,7 +189,10 @@ def test_entries_that_are_no_observation_never_enter():
 
 
 def test_frames_without_observations_only_predict():
-    step = FusionStep(DEFAULT, 2, 1)
+    """Without skeleton-aware coasting (and a fixed q), an unobserved joint is the plain
+    constant-velocity prediction."""
+    config = dataclasses.replace(DEFAULT, skeleton_coasting=False, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 1)
     for frame in range(4):
         z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
         before = step.step(make_group(frame * FRAME_NS, z))
@@ -297,3 +301,59 @@ def test_a_group_of_the_wrong_shape_is_refused():
 
 def test_a_block_result_has_every_step_result_field_by_name():
     assert BlockResult._fields == tuple(f.name for f in dataclasses.fields(StepResult))
+
+
+def test_coasting_decays_the_velocity_and_drops_the_joint_past_the_horizon():
+    """Hand-computed coasting: after the plain prediction over dt the velocity, pv and vv are
+    multiplied by f = exp(-dt / 0.1), f and f^2; past coast_horizon_s (0.3 s) without an
+    observation the estimate is NaN, and it is not predicted."""
+    config = dataclasses.replace(DEFAULT, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 1)
+    for frame in range(4):
+        z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
+        before = step.step(make_group(frame * FRAME_NS, z))
+    (pp, pv), (_, vv) = step.covariances()[0]
+    dt, q = 2 * DT, config.q_accel
+    result = step.step(make_group(5 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    f = np.exp(-dt / config.coast_velocity_time_s)
+    assert result.predicted[0] and not result.reinitialised[0]
+    np.testing.assert_allclose(result.position[0], before.position[0] + dt * before.velocity[0])
+    np.testing.assert_allclose(result.velocity[0], f * before.velocity[0], rtol=1e-12)
+    expected_pv = f * (pv + dt * vv + q * dt * dt / 2)
+    assert result.position_velocity_covariance[0] == pytest.approx(expected_pv, rel=1e-12)
+    assert result.velocity_variance[0] == pytest.approx(f * f * (vv + q * dt), rel=1e-12)
+    # the next prediction starts from the decayed velocity
+    later = step.step(make_group(6 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    np.testing.assert_allclose(
+        later.position[0], result.position[0] + DT * result.velocity[0], rtol=1e-12
+    )
+    # last seen at frame 3 (0.1 s): frames 4-12 are within 0.3 s, frame 13 (0.333 s) is not
+    for frame in range(7, 13):
+        assert step.step(make_group(frame * FRAME_NS, np.full((2, 1, 3), np.nan))).predicted[0]
+    gone = step.step(make_group(13 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    assert not gone.predicted[0] and np.isnan(gone.position[0]).all()
+    assert np.isnan(gone.position_variance[0])
+
+
+def test_coasting_keeps_a_joint_at_its_bone_length_from_the_parent():
+    """A parent (joint 0) and child (joint 1) 0.3 m apart fused for 10 frames learn the bone
+    (0.3 m exactly: every length equals the first); the child then drops out and moves
+    away in its prediction, and is put back at 0.3 m from the parent along its direction."""
+    geometry = SensorGeometry(
+        np.zeros((0, 2), np.int64), np.array([2, 3, 4, 5]), np.zeros((2, 3)),
+        np.tile([0.0, 0.0, 1.0], (2, 1)), np.array([[0, 1]]),
+    )  # fmt: skip
+    config = dataclasses.replace(DEFAULT, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 6, geometry)
+    body = np.stack([A, A + 0.3 * X, A + Y, A + 2 * Y, A + 3 * Y, A + 4 * Y])
+    for frame in range(10):
+        moving = body + 0.04 * frame * Y  # the whole body rises at 1.2 m/s
+        result = step.step(make_group(frame * FRAME_NS, np.repeat(moving[None], 2, axis=0)))
+    assert result.bone_length[1] == pytest.approx(0.3, rel=1e-12)
+    assert np.isnan(result.bone_length[0])  # the root has no bone
+    z = np.repeat((body + 0.04 * 10 * Y)[None], 2, axis=0)
+    z[:, 1] = np.nan
+    result = step.step(make_group(10 * FRAME_NS, z))
+    assert result.predicted[1]
+    offset = result.position[1] - result.position[0]
+    assert np.linalg.norm(offset) == pytest.approx(0.3, rel=1e-12)

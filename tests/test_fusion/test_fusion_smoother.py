@@ -26,41 +26,53 @@ PRESETS = {
 }
 
 
-def transition(config: FusionConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """The reference's per-joint F and Q over ``dt``: state [x, vx, y, vy, z, vz] or [x, y, z]."""
+def transition(config: FusionConfig, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's per-joint F and Q over ``dt`` with process noise ``q``: state
+    [x, vx, y, vy, z, vz] or [x, y, z]."""
     if config.motion_model == "constant_velocity":
         F = np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
-        return F, Q_continuous_white_noise(
-            dim=2, dt=dt, spectral_density=config.q_accel, block_size=3
-        )
-    return np.eye(3), np.eye(3) * config.q_position * dt
+        return F, Q_continuous_white_noise(dim=2, dt=dt, spectral_density=q, block_size=3)
+    return np.eye(3), np.eye(3) * q * dt
 
 
 def filterpy_smoothed(config: FusionConfig, groups: list) -> tuple[np.ndarray, ...]:
     """Smoothed (K, J, 3) positions and velocities (NaN with the position model) and (K, J)
     position variances by filterpy: the reference filter
     forward, recording each joint's x and P, then ``rts_smoother`` per joint and segment (a
-    segment starts where the joint was (re)initialised), with Fs[k], Qs[k] the transition into
-    frame k, as ``batch_filter`` uses them."""
+    segment starts where the joint was (re)initialised, and is a run of frames with an
+    estimate: coasting past its horizon leaves a joint without), with Fs[k], Qs[k] the
+    transition into frame k, as ``batch_filter`` uses them, Qs[k] with the joint's process
+    noise out of frame k - 1 (adaptive process noise)."""
     n_sensors, n_joints = groups[0].valid.shape
     reference = FilterpyReference(config, n_sensors, n_joints)
-    xs, ps, dts, starts = [], [], [], []
+    xs, ps, dts, starts, qs, known = [], [], [], [], [], []
     for group in groups:
         result = reference.step(group)
         xs.append([kf.x.copy() for kf in reference.filters])
         ps.append([kf.P.copy() for kf in reference.filters])
         dts.append(result.dt_s)
         starts.append(result.reinitialised.copy())
+        qs.append(result.process_noise.copy())
+        known.append(np.isfinite(result.position[:, 0]))
     position = np.full((len(groups), n_joints, 3), np.nan)
     velocity = position.copy()
     variance = np.full((len(groups), n_joints), np.nan)
     stride = 2 if config.motion_model == "constant_velocity" else 1
     for joint in range(n_joints):
-        begins = [k for k in range(len(groups)) if starts[k][joint]] + [len(groups)]
-        for begin, end in itertools.pairwise(begins):
+        begins = [
+            k for k in range(len(groups))
+            if known[k][joint] and (starts[k][joint] or k == 0 or not known[k - 1][joint])
+        ]  # fmt: skip
+        for begin in begins:
+            end = begin + 1
+            while end < len(groups) and known[end][joint] and not starts[end][joint]:
+                end += 1
             Xs = np.array([xs[k][joint] for k in range(begin, end)])
             Ps = np.array([ps[k][joint] for k in range(begin, end)])
-            Fs, Qs = zip(*(transition(config, dts[k]) for k in range(begin, end)), strict=True)
+            Fs, Qs = zip(
+                *(transition(config, dts[k], qs[max(k - 1, 0)][joint]) for k in range(begin, end)),
+                strict=True,
+            )
             x, P, _, _ = reference.filters[joint].rts_smoother(Xs, Ps, list(Fs), list(Qs))
             position[begin:end, joint] = x[:, ::stride, 0]
             if stride == 2:
