@@ -264,8 +264,8 @@ class FilterpyReference:
                 result.fast[joint] = self._score(kf, observations, previous)
             z, R = self._fuse(observations)
             result.fused_measurement[joint], result.fused_noise[joint] = z, R
-            recovering = not due and self.config.track_recovery and self._recovering(
-                joint, observations
+            recovering = (
+                not due and self.config.track_recovery and self._recovering(joint, observations)
             )
             if due or recovering:
                 self._disagreed[joint] = 0
@@ -314,8 +314,7 @@ class FilterpyReference:
         config = self.config
         kf = self.filters[joint]
         r_nominal = 1.0 / sum(
-            1.0 / (config.r0 * (config.inferred_gain if o.inferred else 1.0))
-            for o in observations
+            1.0 / (config.r0 * (config.inferred_gain if o.inferred else 1.0)) for o in observations
         )
         S = kf.H @ prior @ kf.H.T + r_nominal * np.eye(3)
         nis = float(y @ np.linalg.solve(S, y)) / 3

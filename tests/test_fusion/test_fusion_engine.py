@@ -312,7 +312,7 @@ def test_coasting_decays_the_velocity_and_drops_the_joint_past_the_horizon():
     for frame in range(4):
         z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
         before = step.step(make_group(frame * FRAME_NS, z))
-    (pp, pv), (_, vv) = step.covariances()[0]
+    (_, pv), (_, vv) = step.covariances()[0]
     dt, q = 2 * DT, config.q_accel
     result = step.step(make_group(5 * FRAME_NS, np.full((2, 1, 3), np.nan)))
     f = np.exp(-dt / config.coast_velocity_time_s)

@@ -38,9 +38,12 @@ CONFIGS = {
         adaptive_q_max_step=3.0,
     ),
     "recovery_only": dataclasses.replace(
-        FusionConfig.preset("paper"), track_recovery=True, recovery_d2=9.0,
-        recovery_agreement_m=0.3, recovery_frames=2,
-    ),  # fmt: skip
+        FusionConfig.preset("paper"),
+        track_recovery=True,
+        recovery_d2=9.0,
+        recovery_agreement_m=0.3,
+        recovery_frames=2,
+    ),
     "coasting_only": dataclasses.replace(
         FusionConfig.preset("default"),
         adaptive_process_noise=False,
