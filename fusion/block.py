@@ -267,8 +267,8 @@ class FilterState(NamedTuple):
     rejected: np.ndarray
     """(J,) int64 frames in a row the joint was observed and the gate accepted nothing."""
     q: np.ndarray
-    """(J,) float64 process noise q_accel of each joint's next prediction, m^2/s^3 (adaptive
-    process noise; ``q_accel`` without it)."""
+    """(J,) float64 process noise q_accel of each joint's next prediction with adaptive
+    process noise, m^2/s^3 (``adaptive_q_start`` at first; unread without it)."""
     nis: np.ndarray
     """(J,) float64 exponentially smoothed normalised innovation squared, per axis (1 is what
     the model expects)."""
@@ -293,7 +293,7 @@ class FilterState(NamedTuple):
             initialised=np.zeros(n_joints, dtype=np.bool_),
             clock=np.zeros(2, dtype=np.int64),
             rejected=np.zeros(n_joints, dtype=np.int64),
-            q=np.full(n_joints, config.q_accel),
+            q=np.full(n_joints, config.adaptive_q_start),
             nis=np.ones(n_joints),
             disagreed=np.zeros(n_joints, dtype=np.int64),
             bone_length=np.full(n_joints, np.nan),
@@ -428,6 +428,7 @@ class KernelParams(NamedTuple):
     adaptive_q_max: float
     adaptive_q_smoothing: float
     adaptive_q_max_step: float
+    adaptive_q_target_nis: float
     track_recovery: bool
     """``track_recovery``, in the proposed method."""
     recovery_d2: float
@@ -489,6 +490,7 @@ def kernel_params(
         adaptive_q_max=float(config.adaptive_q_max),
         adaptive_q_smoothing=float(config.adaptive_q_smoothing),
         adaptive_q_max_step=float(config.adaptive_q_max_step),
+        adaptive_q_target_nis=float(config.adaptive_q_target_nis),
         track_recovery=fusion_rules and config.track_recovery,
         recovery_d2=float(config.recovery_d2),
         recovery_agreement_m=float(config.recovery_agreement_m),

@@ -161,9 +161,16 @@ class FusionConfig:
     ``default`` (the shipped q_accel = 1 loses a 6 m/s sprint, 500 over-smooths nothing but
     jitters slow motion); off in ``paper``. Constant-velocity model only."""
 
-    adaptive_q_min: float = 1.0
-    """Lower bound of the adapted q_accel, m^2/s^3. 1: the shipped fixed q, about right for
-    slow motion; lower would let a still joint's prediction lag its first movement."""
+    adaptive_q_start: float = 300.0
+    """q_accel of a joint's first prediction with adaptive process noise, m^2/s^3 (kept across
+    restarts, adapted from then on). 300: a body first seen mid-sprint is followed from its
+    first frames (the CMU sprint is lost with 1), and a slow one brings it down within a few
+    frames."""
+
+    adaptive_q_min: float = 10.0
+    """Lower bound of the adapted q_accel, m^2/s^3. 10: sqrt(q dt) = 0.6 m/s of velocity change
+    per frame, enough that a joint at rest is not left behind by its first movement while q
+    climbs; on simulated slow motions (cross_arms) it costs under 3 % against q = 1."""
 
     adaptive_q_max: float = 2000.0
     """Upper bound of the adapted q_accel, m^2/s^3. 2000: sqrt(q dt) = 8 m/s of velocity change
@@ -177,6 +184,14 @@ class FusionConfig:
     adaptive_q_max_step: float = 2.0
     """Largest factor q_accel changes by in one frame, >= 1. 2: from 1 to 500 in 9 frames
     (0.3 s), and a single outlier frame moves q by at most a factor 2."""
+
+    adaptive_q_target_nis: float = 0.1
+    """The smoothed NIS the adaptation drives q towards, > 0: q *= nis / target. 1 would be
+    right if the sensors' noise were r0; but r0 = (3 cm)^2 is deliberately conservative (it
+    also covers calibration error and the likelihood rules' scale), while a tracked Kinect
+    joint jitters by about 1 cm, so a filter with a well-chosen q sees NIS near
+    (1 cm / 3 cm)^2 = 0.1. On the simulated motions 0.1 keeps q within 4 % of each motion's best
+    fixed q; 1 leaves q near its floor and lags fast motion."""
 
     track_recovery: bool = True
     """Restart a joint whose sensors agree among themselves but none with the prediction for
@@ -306,9 +321,11 @@ _POSITIVE = (
     "gated_q_accel",
     "gated_q_position",
     "confidence_weight_tracked",
+    "adaptive_q_start",
     "adaptive_q_min",
     "adaptive_q_max",
     "adaptive_q_max_step",
+    "adaptive_q_target_nis",
     "recovery_d2",
     "recovery_agreement_m",
     "recovery_frames",

@@ -172,13 +172,14 @@ def adapt_process_noise(
 ) -> None:  # fmt: skip
     """After an update: NIS = ||y||^2 / (3 (P-_pos + R0)), y the innovation, R0 = 1 /
     ``nominal_information`` the fused noise had every observation been fully likely; smoothed,
-    nis = (1 - a) nis + a NIS; q *= clip(nis, 1 / step, step), within [q_min, q_max]."""
+    nis = (1 - a) nis + a NIS; q *= clip(nis / target, 1 / step, step), within
+    [q_min, q_max]."""
     y2 = innovation[0] ** 2 + innovation[1] ** 2 + innovation[2] ** 2
     nis = y2 / (3.0 * (predicted_pp + 1.0 / nominal_information))
     alpha = cfg.adaptive_q_smoothing
     state.nis[j] = (1.0 - alpha) * state.nis[j] + alpha * nis
     step = cfg.adaptive_q_max_step
-    factor = min(max(state.nis[j], 1.0 / step), step)
+    factor = min(max(state.nis[j] / cfg.adaptive_q_target_nis, 1.0 / step), step)
     state.q[j] = min(max(state.q[j] * factor, cfg.adaptive_q_min), cfg.adaptive_q_max)
 
 

@@ -60,7 +60,7 @@ class FilterpyReference:
         self._swaps = geometry is not None and config.swap_correction
         self._adaptive = geometry is not None and config.adaptive_theta
         self._adaptive_q = config.adaptive_process_noise and self._constant_velocity
-        self._q = [config.q_accel] * n_joints
+        self._q = [config.adaptive_q_start] * n_joints
         """Each joint's own q_accel (adaptive process noise)."""
         self._nis = [1.0] * n_joints
         self._disagreed = [0] * n_joints
@@ -321,7 +321,7 @@ class FilterpyReference:
         a = config.adaptive_q_smoothing
         self._nis[joint] = (1 - a) * self._nis[joint] + a * nis
         step = config.adaptive_q_max_step
-        factor = float(np.clip(self._nis[joint], 1 / step, step))
+        factor = float(np.clip(self._nis[joint] / config.adaptive_q_target_nis, 1 / step, step))
         q = float(np.clip(self._q[joint] * factor, config.adaptive_q_min, config.adaptive_q_max))
         self._q[joint] = q
 

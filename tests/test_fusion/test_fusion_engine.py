@@ -28,9 +28,11 @@ PAPER = FusionConfig.preset("paper")
 
 def cv_prior(config: FusionConfig, dt: float = DT) -> float:
     """Predicted position variance one step after a (re)initialisation, constant velocity:
-    pp + 2 dt pv + dt^2 vv + q dt^3 / 3 with pv = 0."""
+    pp + 2 dt pv + dt^2 vv + q dt^3 / 3 with pv = 0; q is ``adaptive_q_start`` with adaptive
+    process noise (a joint's first prediction), else ``q_accel``."""
     p0, v0 = config.initial_position_variance, config.initial_velocity_variance
-    return p0 + dt * dt * v0 + config.q_accel * dt**3 / 3
+    q = config.adaptive_q_start if config.adaptive_process_noise else config.q_accel
+    return p0 + dt * dt * v0 + q * dt**3 / 3
 
 
 def started(config: FusionConfig, n_sensors: int, at: np.ndarray = A) -> FusionStep:
