@@ -78,7 +78,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     base = FusionConfig()
-    fixed_default = dataclasses.replace(base, adaptive_process_noise=False)
     # per motion, per seed: name -> error
     table: dict[str, list[dict[str, float]]] = {}
     for motion, source in motions():
@@ -87,7 +86,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             directory = simulated(args.sessions, motion, source, seed, args.duration)
             row = score(directory, {m: base for m in SHIPPED})
             for q in Q_ACCEL_GRID:
-                at_q = dataclasses.replace(fixed_default, q_accel=q)
+                # the preset keeps adaptive_process_noise on: pinning its bounds fixes q
+                at_q = dataclasses.replace(
+                    base, adaptive_q_start=q, adaptive_q_min=q, adaptive_q_max=q
+                )
                 gated_q = dataclasses.replace(base, gated_q_accel=q)
                 got = score(directory, {"default": at_q, "gated": gated_q})
                 row[f"default@q={q:g}"], row[f"gated@q={q:g}"] = got["default"], got["gated"]

@@ -322,6 +322,8 @@ class Rig(NamedTuple):
     """(J,) int64: each joint's parent in the skeleton, -1 for a root or without bones."""
     order: np.ndarray
     """(J,) int64: the joints, every parent before its children (skeleton-aware coasting)."""
+    feet: np.ndarray
+    """(F, 2) int64: (ankle, foot) joint pairs, the label-free facing cue at a restart."""
 
     @classmethod
     def of(cls, geometry: SensorGeometry | None, n_sensors: int, n_joints: int) -> Rig:
@@ -332,7 +334,8 @@ class Rig(NamedTuple):
         if geometry is None:
             zeros = np.zeros((n_sensors, 3))
             order = np.arange(n_joints, dtype=np.int64)
-            return cls(mirror, np.zeros(4, dtype=np.int64), zeros, zeros.copy(), parent, order)
+            torso, feet = np.zeros(4, dtype=np.int64), np.zeros((0, 2), dtype=np.int64)
+            return cls(mirror, torso, zeros, zeros.copy(), parent, order, feet)
         geometry.check(n_sensors, n_joints)
         left, right = geometry.left_right.T
         mirror[left], mirror[right] = right, left
@@ -345,6 +348,7 @@ class Rig(NamedTuple):
             sensor_axes=np.array(geometry.sensor_axes, dtype=np.float64),
             parent=parent,
             order=parents_first(parent),
+            feet=np.array(geometry.feet, dtype=np.int64).reshape(-1, 2),
         )
 
 
@@ -414,6 +418,8 @@ class KernelParams(NamedTuple):
     """``swap_correction`` and the method has a rig."""
     adaptive_theta: bool
     """``adaptive_theta`` and the method has a rig."""
+    restart_facing: bool
+    facing_feet_min_m: float
     depth_noise_a: float
     depth_noise_b: float
     adaptive_theta_k: float
@@ -476,6 +482,8 @@ def kernel_params(
         nominal_dt_s=float(config.nominal_dt_s),
         swap_correction=geometry and config.swap_correction,
         adaptive_theta=geometry and config.adaptive_theta,
+        restart_facing=geometry and config.restart_facing,
+        facing_feet_min_m=float(config.facing_feet_min_m),
         depth_noise_a=float(config.depth_noise_a),
         depth_noise_b=float(config.depth_noise_b),
         adaptive_theta_k=float(config.adaptive_theta_k),

@@ -106,6 +106,19 @@ class FusionConfig:
     threshold"): a still joint far from a sensor should not vote "moved" on depth noise alone. On
     in ``default``; off in ``paper``. Needs the rig's `fusion.SensorGeometry`."""
 
+    restart_facing: bool = True
+    """With swap correction, decide the labelling of each sensor at a restart (torso not
+    fresh, so no prediction to score against) from the facing observed in that frame
+    (docs/method.md "Facing at a restart"): which way the feet point from the ankles, else the
+    majority of the sensors' torso normals; a sensor behind it is relabelled. Without it a body
+    restarting while sensors see its back starts mirrored, and swap correction, which follows
+    the prediction, keeps it so. On in ``default``; off in ``paper``. Needs the rig."""
+
+    facing_feet_min_m: float = 0.05
+    """Length the summed foot-minus-ankle vectors (across the up direction) must reach for the
+    feet to decide the facing at a restart, m. 0.05: one foot seen by one sensor is about
+    0.1 m; less means the feet were not seen (or point up), and the torso normals decide."""
+
     depth_noise_a: float = 0.01
     """Constant term of the depth noise model sigma(z) = a + b z^2, m: the standard deviation of a
     Kinect joint's position along the sensor's axis at close range. [ours] 1 cm, the jitter of a
@@ -317,6 +330,7 @@ _POSITIVE = (
     "reinit_after_s",
     "nominal_dt_s",
     "adaptive_theta_k",
+    "facing_feet_min_m",
     "gated_reinit_frames",
     "gated_q_accel",
     "gated_q_position",
@@ -377,6 +391,7 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "inferred_gain": 4.0,
                 "swap_correction": True,
                 "adaptive_theta": True,
+                "restart_facing": True,
                 "adaptive_process_noise": True,
                 "track_recovery": True,
                 "skeleton_coasting": True,
@@ -389,6 +404,7 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "inferred_gain": 1.0,
                 "swap_correction": False,
                 "adaptive_theta": False,
+                "restart_facing": False,
                 "adaptive_process_noise": False,
                 "track_recovery": False,
                 "skeleton_coasting": False,

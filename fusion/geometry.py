@@ -42,8 +42,14 @@ class SensorGeometry:
     of at most one bone; what skeleton-aware coasting keeps a predicted joint to. Empty (the
     default): no coasting to the body."""
 
+    feet: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    """(F, 2) int: (ankle, foot) joint index pairs: which way the feet point from the ankles
+    is the facing cue that no left/right mislabelling flips (swap correction at a restart).
+    Empty (the default): the sensors' torso normals decide alone."""
+
     def __post_init__(self) -> None:
         bones = np.array(self.bones, dtype=np.int64).reshape(-1, 2)
+        feet = np.array(self.feet, dtype=np.int64).reshape(-1, 2)
         if len(set(bones[:, 1].tolist())) != len(bones):
             raise FusionError("geometry bones must give each joint at most one parent")
         pairs = np.array(self.left_right, dtype=np.int64).reshape(-1, 2)
@@ -68,6 +74,7 @@ class SensorGeometry:
             ("sensor_positions", positions),
             ("sensor_axes", axes / length),
             ("bones", bones),
+            ("feet", feet),
         ):
             object.__setattr__(self, name, _frozen(value))
 
@@ -78,7 +85,12 @@ class SensorGeometry:
             raise FusionError(
                 f"geometry has {len(self.sensor_positions)} sensors, the method {n_sensors}"
             )
-        named = (("left_right", self.left_right), ("torso", self.torso), ("bones", self.bones))
+        named = (
+            ("left_right", self.left_right),
+            ("torso", self.torso),
+            ("bones", self.bones),
+            ("feet", self.feet),
+        )
         for name, indices in named:
             if indices.size and not (indices.min() >= 0 and indices.max() < n_joints):
                 raise FusionError(f"geometry {name} indices must be in 0..{n_joints - 1}")

@@ -379,13 +379,16 @@ def swap_decision(
     fresh: np.ndarray,
     state: FilterState,
     rig: Rig,
+    facing: np.ndarray,
     cfg: KernelParams,
 ) -> bool:
     """Relabel sensor ``s``'s left/right joints: score each labelling of its paired
     observations by sum min(d2, -2 ln l_min) under the prediction (the negative log of the
     floored likelihood, doubled: lower is likelier), counting a joint only if it and its mirror
     are fresh, and keep the likelier; on a tie, relabel exactly when the predicted torso (all
-    four joints fresh) faces away from the sensor."""
+    four joints fresh) faces away from the sensor, or, with ``restart_facing`` and a torso
+    not fresh (the body restarts), when the sensor is behind the facing observed in this frame
+    (``facing``, from `observed_facing`)."""
     as_reported = relabelled = 0.0
     cap = cfg.likelihood_cap
     for j in range(observed.shape[1]):
@@ -401,8 +404,75 @@ def swap_decision(
         return relabelled < as_reported
     for t in range(4):
         if not fresh[rig.torso[t]]:
-            return False
+            return cfg.restart_facing and behind_observed_facing(facing, rig.sensor_positions[s])
     return facing_away(state.position, rig.torso, rig.sensor_positions[s])
+
+
+@equation
+def observed_facing(
+    frames: FrameBlock, k: int, reported: np.ndarray, rig: Rig, facing: np.ndarray,
+    cfg: KernelParams,
+) -> None:  # fmt: skip
+    """The body's facing from this frame's observations alone, by cues no mislabelling can
+    flip, into ``facing`` = [found, forward (3), centre (3)]: up = sum of (shoulders - hips)
+    over every sensor that sees all four torso joints (a left/right swap leaves the sum of both
+    sides as it is), centre the mean of those torso joints; forward the sum over sensors and
+    feet of foot - ankle (a swap relabels a foot with its own ankle) with its component along
+    up removed, when its length reaches ``facing_feet_min_m``; else the majority of the
+    sensors' own torso normals (left x up as each reports it, each normalised: a sensor that
+    sees the back reports the mirror normal, so the front views must outnumber it)."""
+    ux = uy = uz = cx = cy = cz = 0.0
+    fx = fy = fz = nx = ny = nz = 0.0
+    views = 0
+    ls, rs, lh, rh = rig.torso[0], rig.torso[1], rig.torso[2], rig.torso[3]
+    for s in range(reported.shape[0]):
+        if reported[s, ls] and reported[s, rs] and reported[s, lh] and reported[s, rh]:
+            p = frames.positions[k, s]
+            views += 1
+            sx = p[ls, 0] + p[rs, 0] - p[lh, 0] - p[rh, 0]
+            sy = p[ls, 1] + p[rs, 1] - p[lh, 1] - p[rh, 1]
+            sz = p[ls, 2] + p[rs, 2] - p[lh, 2] - p[rh, 2]
+            ux, uy, uz = ux + sx, uy + sy, uz + sz
+            cx += (p[ls, 0] + p[rs, 0] + p[lh, 0] + p[rh, 0]) / 4
+            cy += (p[ls, 1] + p[rs, 1] + p[lh, 1] + p[rh, 1]) / 4
+            cz += (p[ls, 2] + p[rs, 2] + p[lh, 2] + p[rh, 2]) / 4
+            lx = p[ls, 0] - p[rs, 0] + p[lh, 0] - p[rh, 0]
+            ly = p[ls, 1] - p[rs, 1] + p[lh, 1] - p[rh, 1]
+            lz = p[ls, 2] - p[rs, 2] + p[lh, 2] - p[rh, 2]
+            mx, my, mz = ly * sz - lz * sy, lz * sx - lx * sz, lx * sy - ly * sx
+            norm = math.sqrt(mx * mx + my * my + mz * mz)
+            if norm > 0.0:
+                nx, ny, nz = nx + mx / norm, ny + my / norm, nz + mz / norm
+        for f in range(rig.feet.shape[0]):
+            ankle, foot = rig.feet[f, 0], rig.feet[f, 1]
+            if reported[s, ankle] and reported[s, foot]:
+                fx += frames.positions[k, s, foot, 0] - frames.positions[k, s, ankle, 0]
+                fy += frames.positions[k, s, foot, 1] - frames.positions[k, s, ankle, 1]
+                fz += frames.positions[k, s, foot, 2] - frames.positions[k, s, ankle, 2]
+    up = math.sqrt(ux * ux + uy * uy + uz * uz)
+    facing[0] = 0.0
+    if views == 0 or up == 0.0:
+        return
+    ux, uy, uz = ux / up, uy / up, uz / up
+    along = fx * ux + fy * uy + fz * uz
+    fx, fy, fz = fx - along * ux, fy - along * uy, fz - along * uz
+    if math.sqrt(fx * fx + fy * fy + fz * fz) < cfg.facing_feet_min_m:
+        fx, fy, fz = nx, ny, nz
+    facing[0] = 1.0
+    facing[1], facing[2], facing[3] = fx, fy, fz
+    facing[4], facing[5], facing[6] = cx / views, cy / views, cz / views
+
+
+@equation
+def behind_observed_facing(facing: np.ndarray, sensor: np.ndarray) -> bool:
+    """The sensor lies behind the observed facing (`observed_facing`): the direction from
+    the observed torso centre to it has a negative component along the forward direction."""
+    if facing[0] == 0.0:
+        return False
+    dot = 0.0
+    for a in range(3):
+        dot += (sensor[a] - facing[4 + a]) * facing[1 + a]
+    return bool(dot < 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -432,8 +502,8 @@ def fusion_block(
 def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
-    relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,) and the
-    weighted sum of a joint's observations (3,)."""
+    relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,), the
+    weighted sum of a joint's observations (3,) and the observed facing (7,)."""
     return (
         np.empty((n_joints, 3)),
         np.empty((n_sensors, n_joints), dtype=np.bool_),
@@ -444,6 +514,7 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
         np.empty((n_sensors, n_joints), dtype=np.uint8),
         np.empty(3),
         np.empty(3),
+        np.zeros(7),
     )
 
 
@@ -460,7 +531,9 @@ def fusion_frame(
 ) -> None:
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
-    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum = scratch
+    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing = (
+        scratch
+    )
     n_sensors, n_joints = observed.shape
     t_ns = frames.t_ns[k]
 
@@ -477,9 +550,12 @@ def fusion_frame(
     for s in range(n_sensors):
         for j in range(n_joints):
             reported[s, j] = is_observation(frames, k, s, j)
+    facing[0] = 0.0
+    if cfg.swap_correction and cfg.restart_facing:
+        observed_facing(frames, k, reported, rig, facing, cfg)
     for s in range(n_sensors):
         swapped = cfg.swap_correction and swap_decision(
-            frames, k, s, reported, fresh, state, rig, cfg
+            frames, k, s, reported, fresh, state, rig, facing, cfg
         )
         out.swapped[o, s] = swapped
         for j in range(n_joints):

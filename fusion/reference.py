@@ -198,7 +198,45 @@ class FilterpyReference:
                 exchanged += self._log_likelihood(partner, z)
         if exchanged != as_reported:
             return exchanged > as_reported
-        return all(fresh[j] for j in self._rig.torso) and self._faces_away(sensor)
+        if all(fresh[j] for j in self._rig.torso):
+            return self._faces_away(sensor)
+        return self.config.restart_facing and self._behind_observed_facing(group, sensor)
+
+    def _behind_observed_facing(self, group: FrameGroup, sensor: int) -> bool:
+        """At a restart: the sensor is behind the facing this frame's observations show, by
+        label-free cues: up from the sum of shoulders minus hips over the sensors that see the
+        whole torso, forward from the feet (foot - ankle summed, across up) or, if they are
+        too short, from the sum of those sensors' unit torso normals."""
+        torso = [int(j) for j in self._rig.torso]
+        views = [
+            s
+            for s in range(self.n_sensors)
+            if all(self._observed_z(group, s, j) is not None for j in torso)
+        ]
+        if not views:
+            return False
+        up, centre, normals = np.zeros(3), np.zeros(3), np.zeros(3)
+        for s in views:
+            ls, rs, lh, rh = (np.asarray(group.positions[s, j], dtype=float) for j in torso)
+            here = ls + rs - lh - rh
+            up += here
+            centre += (ls + rs + lh + rh) / 4
+            normal = np.cross(ls - rs + lh - rh, here)
+            if np.linalg.norm(normal) > 0:
+                normals += normal / np.linalg.norm(normal)
+        if np.linalg.norm(up) == 0:
+            return False
+        up /= np.linalg.norm(up)
+        feet = np.zeros(3)
+        for s in range(self.n_sensors):
+            for ankle, foot in self._rig.feet.tolist():
+                za, zf = self._observed_z(group, s, ankle), self._observed_z(group, s, foot)
+                if za is not None and zf is not None:
+                    feet += zf - za
+        feet -= np.dot(feet, up) * up
+        forward = feet if np.linalg.norm(feet) >= self.config.facing_feet_min_m else normals
+        to_sensor = self._rig.sensor_positions[sensor] - centre / len(views)
+        return float(np.dot(to_sensor, forward)) < 0
 
     def _faces_away(self, sensor: int) -> bool:
         """The predicted torso's normal (left x up, right-handed) points away from ``sensor``."""

@@ -299,6 +299,10 @@ class Session:
             np.array(positions),
             np.array(axes),
             np.array(self.skeleton.bones, dtype=np.int64).reshape(-1, 2),
+            np.array(
+                [b for b in self.skeleton.bones if "foot" in self.skeleton.joints[b[1]].lower()],
+                dtype=np.int64,
+            ).reshape(-1, 2),
         )
 
     def floor(self) -> Floor | None:

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 from fusion_builders import (
+    BODY,
     FRAME_NS,
     LEFT_RIGHT,
     MIRROR,
@@ -66,8 +67,9 @@ def fused_left_limbs(method_name: str, n_frames: int = 30) -> tuple[np.ndarray, 
 
 def test_swap_correction_keeps_the_left_limbs_on_the_left():
     own, mirrored, flags = fused_left_limbs("default")
-    assert flags[0] == [False] * 5  # first frame: no prediction to judge facing or score with
-    assert all(f == [False, False, False, True, True] for f in flags[1:])
+    # first frame: no prediction, so the facing observed decides (restart facing): the three
+    # front views' torso normals outvote the two back views'
+    assert all(f == [False, False, False, True, True] for f in flags)
     # the first frame starts every joint at the mean of its views (two of three mirrored for the
     # hidden limbs): the second is on the right side, and once the constant-velocity filter has
     # shed the velocity that jump gave it (a quarter of a second), within a few cm
@@ -127,7 +129,9 @@ def test_a_sensor_behind_a_correctly_predicted_body_is_relabelled():
     truth = pose(YAW)
     mirrored = behind(YAW, geometry)
     step = FusionStep(DEFAULT, 5, len(truth), geometry)
-    step.step(make_group(0, np.repeat(truth[None], 5, axis=0)))  # every view right: a good start
+    start = np.repeat(truth[None], 5, axis=0)
+    start[mirrored] = np.nan  # a good start: only the front views, which label it right
+    step.step(make_group(0, start))
     result = step.step(make_group(FRAME_NS, kinect_views(truth, mirrored)))
     np.testing.assert_array_equal(result.swapped, mirrored)
     # relabelled, every view agrees: nothing moved, nothing discontinuous, the body unchanged
@@ -212,3 +216,83 @@ def test_swap_flags_follow_a_body_turning_full_circle():
     assert behind_any > 10
     # frame 0 starts from every view, one of them mirrored (the sensor at 90 deg, side-on)
     assert max(errors[1:]) < 0.05
+
+
+# Facing at a restart: `BODY` with feet (15 left foot, 16 right foot, 12 cm ahead of the ankles).
+FOOTED = np.vstack([BODY, [[0.11, -0.9, 0.12], [-0.11, -0.9, 0.12]]])
+FOOTED_MIRROR = np.array([*MIRROR, 16, 15])
+FEET = np.array([[13, 15], [14, 16]])
+
+
+def footed_rig(feet: bool) -> SensorGeometry:
+    """`arc_rig` for `FOOTED`, its feet paired too, with or without the (ankle, foot) cue."""
+    rig = arc_rig()
+    pairs = np.vstack([LEFT_RIGHT, [[15, 16]]])
+    extra = {"feet": FEET} if feet else {}
+    return SensorGeometry(pairs, rig.torso, rig.sensor_positions, rig.sensor_axes, **extra)
+
+
+def first_frame(yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """What the sensors report of `FOOTED` facing ``yaw`` (the ones behind it mirrored), and
+    which are behind."""
+    truth = pose(yaw, FOOTED)
+    back = behind(yaw, arc_rig())
+    return np.where(back[:, None, None], truth[FOOTED_MIRROR], truth), back
+
+
+@pytest.mark.parametrize("yaw_deg", [30.0, 50.0, 290.0, 330.0])
+def test_a_body_first_seen_from_behind_by_most_sensors_starts_the_right_way_round(yaw_deg):
+    """Three or four of five sensors see the back at the first frame. The feet (foot minus
+    ankle, which no mislabelling flips) show the facing: exactly the sensors behind are
+    relabelled, and the fused left joints are the true left ones. Without restart facing
+    nothing is relabelled; from the torso normals alone the majority (the back views) wins."""
+    yaw = math.radians(yaw_deg)
+    views, back = first_frame(yaw)
+    assert back.sum() >= 3
+    truth = pose(yaw, FOOTED)
+    config = FusionConfig.preset("default")
+    step = FusionStep(config, 5, len(FOOTED), footed_rig(feet=True))
+    result = step.step(make_group(0, views))
+    np.testing.assert_array_equal(result.swapped, back)
+    np.testing.assert_allclose(result.position, truth, atol=1e-9)
+    off = dataclasses.replace(config, restart_facing=False)
+    unswapped = FusionStep(off, 5, len(FOOTED), footed_rig(feet=True))
+    assert not unswapped.step(make_group(0, views)).swapped.any()
+    torso_only = FusionStep(config, 5, len(FOOTED), footed_rig(feet=False))
+    np.testing.assert_array_equal(torso_only.step(make_group(0, views)).swapped, ~back)
+
+
+def test_torso_normals_decide_when_the_front_views_are_the_majority():
+    """Two of five sensors behind and no feet cue: the majority of the sensors' own torso
+    normals is the front's, and the two are relabelled."""
+    views, back = first_frame(math.radians(100.0))
+    assert 0 < back.sum() <= 2
+    step = FusionStep(FusionConfig.preset("default"), 5, len(FOOTED), footed_rig(feet=False))
+    np.testing.assert_array_equal(step.step(make_group(0, views)).swapped, back)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_restart_facing_matches_the_reference(seed):
+    """A turning, footed body that vanishes from every sensor for 0.6 s now and then (so it
+    restarts, facing anywhere), with noise: the kernel and the filterpy reference relabel the
+    same sensors at every frame, and agree on every value."""
+    from fusion.reference import FilterpyReference
+
+    rng = np.random.default_rng(seed)
+    rig = footed_rig(feet=True)
+    config = FusionConfig.preset("default")
+    engine = FusionStep(config, 5, len(FOOTED), rig)
+    reference = FilterpyReference(config, 5, len(FOOTED), rig)
+    yaw, restarts = rng.uniform(0, 2 * np.pi), 0
+    for frame in range(120):
+        yaw += 0.05
+        views, _ = first_frame(yaw)
+        views = views + rng.normal(scale=0.01, size=views.shape)
+        if frame % 40 >= 22:  # 18 frames = 0.6 s unseen: the body restarts
+            views[:] = np.nan
+        group = make_group(frame * FRAME_NS, views)
+        expected, result = reference.step(group), engine.step(group)
+        np.testing.assert_array_equal(result.swapped, expected.swapped, err_msg=f"frame {frame}")
+        np.testing.assert_allclose(result.position, expected.position, rtol=1e-9, atol=1e-9)
+        restarts += int(result.reinitialised[rig.torso].all())
+    assert restarts >= 3
