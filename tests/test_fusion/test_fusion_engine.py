@@ -359,3 +359,59 @@ def test_coasting_keeps_a_joint_at_its_bone_length_from_the_parent():
     assert result.predicted[1]
     offset = result.position[1] - result.position[0]
     assert np.linalg.norm(offset) == pytest.approx(0.3, rel=1e-12)
+
+
+def test_track_recovery_restarts_a_joint_its_sensors_agree_is_elsewhere():
+    """The position model (paper's) with track recovery: three sensors see a joint at A, then
+    all at A + 1 m. Every observation is then beyond recovery_d2 of the prediction and the
+    three agree, so the count runs 1, 2, 3 over frames 5-7 and the joint restarts at frame 7
+    at exactly their mean; before, the floored likelihoods barely move it (paper's lost
+    track). Without the switch it is still lost at frame 7."""
+    config = dataclasses.replace(PAPER, track_recovery=True)
+    for recovery, cfg in ((True, config), (False, PAPER)):
+        step = FusionStep(cfg, 3, 1)
+        for frame in range(8):
+            at = A if frame < 5 else A + X
+            result = step.step(make_group(frame * FRAME_NS, np.repeat(at[None, None], 3, axis=0)))
+            if frame == 6:
+                assert np.linalg.norm(result.position[0] - A) < 0.01
+                assert (result.d2[:, 0] > cfg.recovery_d2).all() and not result.recovered[0]
+        assert result.recovered[0] == recovery and result.reinitialised[0] == recovery
+        if recovery:
+            np.testing.assert_allclose(result.position[0], A + X, rtol=1e-15, atol=1e-15)
+            assert np.isnan(result.innovation[0]).all()
+            assert result.position_variance[0] == cfg.initial_position_variance
+        else:
+            assert np.linalg.norm(result.position[0] - A) < 0.01
+
+
+def test_track_recovery_needs_the_sensors_to_agree():
+    """Two sensors jump 1 m apart in opposite directions: both disagree with the prediction,
+    but not with each other's, so no restart."""
+    step = FusionStep(dataclasses.replace(PAPER, track_recovery=True), 2, 1)
+    for frame in range(8):
+        z = np.array([[A], [A]]) if frame < 5 else np.array([[A + X], [A - X]])
+        result = step.step(make_group(frame * FRAME_NS, z))
+        assert not result.recovered[0]
+
+
+def test_adaptive_process_noise_by_hand():
+    """One frame of the NIS rule worked out: a joint started at A by two tracked sensors,
+    then both see it 5 cm along x. NIS = y^2 / (3 (P- + r0 / 2)), nis = 0.7 + 0.3 NIS,
+    q = clip(q0 clip(nis / 0.1, 1/2, 2), 10, 2000) with q0 = adaptive_q_start."""
+    step = started(DEFAULT, 2)
+    result = step.step(make_group(FRAME_NS, np.repeat((A + 0.05 * X)[None, None], 2, axis=0)))
+    prior = cv_prior(DEFAULT)
+    y = result.innovation[0]
+    np.testing.assert_allclose(y, 0.05 * X, atol=1e-15)  # the first frame: at rest, at A
+    nis = 0.05**2 / (3 * (prior + DEFAULT.r0 / 2))
+    smoothed = 0.7 * 1.0 + 0.3 * nis
+    factor = min(max(smoothed / 0.1, 0.5), 2.0)
+    expected = min(max(DEFAULT.adaptive_q_start * factor, 10.0), 2000.0)
+    assert result.process_noise[0] == pytest.approx(expected, rel=1e-12)
+    # the next prediction uses it: P- = pp + 2 dt pv + dt^2 vv + q dt^3 / 3
+    (pp, pv), (_, vv) = step.covariances()[0]
+    after = step.step(make_group(2 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    del after  # unobserved: coasting decays v but leaves pp as predicted
+    expected_pp = pp + 2 * DT * pv + DT * DT * vv + expected * DT**3 / 3
+    assert step.state.pp[0] == pytest.approx(expected_pp, rel=1e-12)
