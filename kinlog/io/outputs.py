@@ -77,7 +77,10 @@ def diagnostics_schema(sensors: list[str], skeleton: SkeletonModel) -> pa.Schema
 
 
 def fused_tracking(result: StepResult) -> np.ndarray:
-    """(J,) tracking state of the fused joints: fused, predicted only, or never observed."""
+    """(J,) tracking state of the fused joints: 2 (TRACKED) fused, observed this frame; 1
+    (INFERRED) predicted only, no observation this frame (with ``default``'s skeleton-aware
+    coasting: within ``coast_horizon_s`` of the last observation, kept at bone length from its
+    parent); 0 (NOT_TRACKED) no estimate (never observed, or past the coasting horizon)."""
     state = np.where(np.isfinite(result.position).all(axis=1), INFERRED, NOT_TRACKED)
     return np.where(np.isfinite(result.fused_measurement).all(axis=1), TRACKED, state).astype(
         np.uint8
