@@ -100,12 +100,16 @@ def main() -> None:
     if args.json:
         print(json.dumps(doc, indent=2))
         return
-    print(f"{doc['machine']} (load {load:.2f} before); corpus of {args.items} items, "
-          f"{args.seconds:g} s captures")
+    print(
+        f"{doc['machine']} (load {load:.2f} before); corpus of {args.items} items, "
+        f"{args.seconds:g} s captures"
+    )
     for r in results:
-        print(f"  {r['workers']} worker(s): {r['items_per_min']:8.1f} items/min "
-              f"({r['items']} items in {r['seconds']:.2f} s, best of {r['all_seconds']}; "
-              f"start-up {r['startup_s']:.2f} s)")
+        print(
+            f"  {r['workers']} worker(s): {r['items_per_min']:8.1f} items/min "
+            f"({r['items']} items in {r['seconds']:.2f} s, best of {r['all_seconds']}; "
+            f"start-up {r['startup_s']:.2f} s)"
+        )
     print(f"  2 workers / 1 worker: {ratio:.2f}x")
 
 

@@ -24,7 +24,10 @@ COMMANDS = {
     "kinlog --version": [sys.executable, "-m", "kinlog.cli", "--version"],
     # the viewer asks the importer about every file it opens: a file it declines must be fast
     "rerun-importer-kinlog (declined file)": [
-        sys.executable, "-m", "kinlog.record.importer", "not-a-capture.xyz",
+        sys.executable,
+        "-m",
+        "kinlog.record.importer",
+        "not-a-capture.xyz",
     ],
 }
 

@@ -446,6 +446,9 @@ class KernelParams(NamedTuple):
     coast_horizon_ns: int
     """``coast_horizon_s`` in whole ns."""
     bone_median_step_m: float
+    bone_constraint: bool
+    """``bone_constraint`` with skeleton-aware coasting, in the proposed method."""
+    bone_constraint_weight: float
     reference: int
     """The sensor ``centre`` and ``centre_kf`` follow."""
     raw_weighting: int
@@ -507,6 +510,8 @@ def kernel_params(
         coast_velocity_time_s=float(config.coast_velocity_time_s),
         coast_horizon_ns=round(config.coast_horizon_s * 1e9),
         bone_median_step_m=float(config.bone_median_step_m),
+        bone_constraint=fusion_rules and config.skeleton_coasting and config.bone_constraint,
+        bone_constraint_weight=float(config.bone_constraint_weight),
         reference=int(reference),
         raw_weighting=int(raw_weighting),
     )

@@ -252,6 +252,15 @@ class FusionConfig:
     which both its joints were fused: the estimate moves this far towards each new length. 2 mm:
     it follows a 10 cm error in 50 frames (under 2 s) and jitters by about the step."""
 
+    bone_constraint: bool = False
+    """With skeleton-aware coasting, also pull every *observed* joint towards its learned bone
+    length from its parent after its update (docs/method.md "Bone-length constraint"), a
+    fraction ``bone_constraint_weight`` of the way. Off in ``default`` unless it pays (see
+    there); off in ``paper``."""
+
+    bone_constraint_weight: float = 0.5
+    """Fraction of the way an observed joint is moved towards its bone length, in (0, 1]."""
+
     def __post_init__(self) -> None:
         for name, hint in _FIELD_TYPES.items():
             object.__setattr__(self, name, _checked_type(name, hint, getattr(self, name)))
@@ -346,6 +355,7 @@ _POSITIVE = (
     "coast_velocity_time_s",
     "coast_horizon_s",
     "bone_median_step_m",
+    "bone_constraint_weight",
 )
 
 

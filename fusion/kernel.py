@@ -236,6 +236,14 @@ def coast(state: FilterState, j: int, parent: int, dt: float, cfg: KernelParams)
             state.velocity[j, a] *= f
         state.pv[j] *= f
         state.vv[j] *= f * f
+    constrain_bone(state, j, parent, 1.0)
+
+
+@equation
+def constrain_bone(state: FilterState, j: int, parent: int, weight: float) -> None:
+    """Move joint ``j``'s position a fraction ``weight`` of the way to distance L (its learned
+    bone length) from its parent's estimate, along the line through both; nothing without a
+    parent, an estimate of it, or L."""
     if parent < 0 or not state.initialised[parent] or not math.isfinite(state.bone_length[j]):
         return
     dx = state.position[j, 0] - state.position[parent, 0]
@@ -243,7 +251,7 @@ def coast(state: FilterState, j: int, parent: int, dt: float, cfg: KernelParams)
     dz = state.position[j, 2] - state.position[parent, 2]
     distance = math.sqrt(dx * dx + dy * dy + dz * dz)
     if distance > 0.0:
-        scale = state.bone_length[j] / distance
+        scale = 1.0 + weight * (state.bone_length[j] / distance - 1.0)
         state.position[j, 0] = state.position[parent, 0] + dx * scale
         state.position[j, 1] = state.position[parent, 1] + dy * scale
         state.position[j, 2] = state.position[parent, 2] + dz * scale
@@ -691,6 +699,9 @@ def fusion_frame(
                 learn_bone(state, j, length, cfg)
             out.bone_length[o, j] = state.bone_length[j]
             if not out.predicted[o, j]:
+                if cfg.bone_constraint and state.initialised[j]:
+                    constrain_bone(state, j, parent, cfg.bone_constraint_weight)
+                    publish_estimate(state, j, out, o, cfg)
                 continue
             coast(state, j, parent, dt, cfg)
             publish_estimate(state, j, out, o, cfg)

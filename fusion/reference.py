@@ -138,22 +138,21 @@ class FilterpyReference:
                     self._bone[joint] = bone + step * float(np.sign(length - bone))
         bone = self._bone[joint]
         result.bone_length[joint] = math.nan if bone is None else bone
-        if not result.predicted[joint]:
-            return
         kf = self.filters[joint]
+        if not result.predicted[joint]:
+            seen_parent = parent is not None and self._last_seen_ns[parent] is not None
+            constrain = self.config.bone_constraint and self._last_seen_ns[joint] is not None
+            if constrain and seen_parent and bone is not None:
+                self._place(joint, parent, bone, self.config.bone_constraint_weight)
+                self._record_state(kf, joint, result)
+            return
         if self._constant_velocity:
             f = math.exp(-dt / self.config.coast_velocity_time_s)
             D = np.kron(np.eye(3), np.diag([1.0, f]))
             kf.x = D @ kf.x
             kf.P = D @ kf.P @ D.T
         if parent is not None and bone is not None and self._last_seen_ns[parent] is not None:
-            origin = self._predicted(parent)
-            offset = self._predicted(joint) - origin
-            distance = float(np.linalg.norm(offset))
-            if distance > 0:
-                placed = origin + offset * (bone / distance)
-                stride = 2 if self._constant_velocity else 1
-                kf.x[0::stride, 0] = placed
+            self._place(joint, parent, bone, 1.0)
         self._record_state(kf, joint, result)
         last = self._last_seen_ns[joint]
         if last is not None and (t_ns - last) / 1e9 > self.config.coast_horizon_s:
@@ -328,6 +327,18 @@ class FilterpyReference:
                 getattr(result, name)[o.sensor, joint] = getattr(o, name)
         if self._last_seen_ns[joint] is not None:
             self._record_state(kf, joint, result)
+
+    def _place(self, joint: int, parent: int, bone: float, weight: float) -> None:
+        """Move ``joint``'s position the fraction ``weight`` of the way to distance ``bone``
+        from its parent's, on the line through both."""
+        origin = self._predicted(parent)
+        offset = self._predicted(joint) - origin
+        distance = float(np.linalg.norm(offset))
+        if distance > 0:
+            target = origin + offset * (bone / distance)
+            here = self._predicted(joint)
+            stride = 2 if self._constant_velocity else 1
+            self.filters[joint].x[0::stride, 0] = here + weight * (target - here)
 
     def _recovering(self, joint: int, observations: list[_Observation]) -> bool:
         """Track recovery: count the frames in a row in which at least two observations lie

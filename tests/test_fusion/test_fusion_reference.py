@@ -119,12 +119,14 @@ RIG_CONFIGS = {
 }
 
 
+@pytest.mark.parametrize("constraint", [False, True])
 @pytest.mark.parametrize("seed", [4, 5])
-def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed):
+def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed, constraint):
     """Skeleton-aware coasting with the rig's bones: both wrists drop out of every
     sensor, within and past the horizon; the bone medians, the decayed velocities, the
-    positions put at bone length and the dropped estimates match the reference."""
-    config = FusionConfig.preset("default")
+    positions put at bone length and the dropped estimates match the reference, and so do the
+    observed joints pulled half-way to their bone length with the bone-length constraint."""
+    config = dataclasses.replace(FusionConfig.preset("default"), bone_constraint=constraint)
     scene = RigScene(seed, hide_limbs=True)
     n_sensors, n_joints = scene.geometry.sensor_positions.shape[0], 15
     engine = FusionStep(config, n_sensors, n_joints, scene.geometry)
