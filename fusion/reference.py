@@ -140,9 +140,13 @@ class FilterpyReference:
         result.bone_length[joint] = math.nan if bone is None else bone
         kf = self.filters[joint]
         if not result.predicted[joint]:
-            seen_parent = parent is not None and self._last_seen_ns[parent] is not None
             constrain = self.config.bone_constraint and self._last_seen_ns[joint] is not None
-            if constrain and seen_parent and bone is not None:
+            if (
+                constrain
+                and parent is not None
+                and self._last_seen_ns[parent] is not None
+                and bone is not None
+            ):
                 self._place(joint, parent, bone, self.config.bone_constraint_weight)
                 self._record_state(kf, joint, result)
             return
