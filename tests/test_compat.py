@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 import kinlog
 from converters.arrow_file import ArrowReader
 from converters.schema import positions_array
+from fusion import FusionConfig
 from kinlog.cli import app
 from kinlog.errors import KinlogError
 from kinlog.session.manifest import MANIFEST_NAME, MANIFEST_VERSION, load_manifest
@@ -36,11 +37,14 @@ def test_a_010_manifest_has_no_version_and_is_migrated(old_session: Path) -> Non
 
 
 def test_a_010_session_fuses_like_its_own_fused_file(old_session: Path) -> None:
-    fused = kinlog.open_session(old_session).fuse("default")
+    # 0.1.0's default had one fixed q_accel = 1: pinning the adaptive q's bounds there gives
+    # its filter back (issue #18 made q adaptive; the other new rules do not act on this take)
+    fixed_q = FusionConfig(adaptive_q_start=1.0, adaptive_q_min=1.0, adaptive_q_max=1.0)
+    fused = kinlog.open_session(old_session).fuse("default", fixed_q)
     with ArrowReader(OLD / "fused.arrow") as reader:
         before = positions_array(reader.read_all())
     assert fused.position.shape == before.shape == (60, 25, 3)
-    # the fusion method changed nothing for a clean two-sensor take: same estimate
+    # the fusion method changed nothing else for a clean two-sensor take: same estimate
     np.testing.assert_allclose(fused.position, before, atol=1e-5)
 
 
