@@ -80,7 +80,10 @@ def test_grid_configs_is_the_product_in_grid_order() -> None:
 def test_tune_finds_the_sane_r0_and_ties_go_to_the_first(moving: Path) -> None:
     evaluator = SessionEvaluator(open_session(moving))
     grid = {"r0": (ABSURD_R0, GOOD_R0)}
-    result = tune([evaluator], ["centre_kf", "default", "centre"], grid)
+    # default's q pinned at 1: its adaptive q would learn this linear motion's velocity in the
+    # first frames (q starts at 300) and extrapolate it even with measurements ignored
+    fixed_q = FusionConfig(adaptive_q_start=1.0, adaptive_q_min=1.0, adaptive_q_max=1.0)
+    result = tune([evaluator], ["centre_kf", "default", "centre"], grid, fixed_q)
     for method in ("centre_kf", "default"):
         ranking = result.rankings[method]
         assert result.best(method).values == {"r0": GOOD_R0}
@@ -153,3 +156,29 @@ def test_cli_tune_errors_are_one_line(moving: Path, tmp_path: Path) -> None:
     result = runner.invoke(app, ["tune", str(moving), "--grid", "bogus=1", "-o", str(out)])
     assert result.exit_code == 1 and "unknown fusion config key 'bogus'" in result.stderr
     assert result.stderr.count("\n") == 1 and not out.exists()
+
+
+def test_cli_tune_holds_a_session_out_and_scores_the_best_there(tmp_path: Path) -> None:
+    """Two sessions, ``a`` and ``b``: with ``--holdout b`` the ranking is ``a``'s alone, and
+    ``b`` is scored with each method's best from ``a``, the same as evaluating it there."""
+    times = sample_times(90, KINECT_HZ)
+    a = build_session(tmp_path, [linear(times)], mocap_of(3.0), name="a")
+    b = build_session(tmp_path, [linear(times)], mocap_of(3.0), name="b")
+    out = tmp_path / "tuned"
+    grid = ["--grid", f"r0={ABSURD_R0},{GOOD_R0}", "--methods", "centre_kf", "-o", str(out)]
+    result = runner.invoke(app, ["tune", str(a), str(b), *grid, "--holdout", "b", "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    entry = doc["methods"]["centre_kf"]
+    assert entry["best"] == {"r0": GOOD_R0}
+    assert list(entry["ranking"][0]["per_session_cm"]) == ["a"]  # b took no part
+    held = doc["holdout"]["centre_kf"]
+    evaluated = runner.invoke(
+        app, ["evaluate", str(b), "--methods", "centre_kf", "--tuned", str(out), "--json"]
+    )
+    score = json.loads(evaluated.stdout)["methods"]["centre_kf"]["mean_cm"]
+    assert held["b"] == pytest.approx(score) and held["mean"] == pytest.approx(score)
+    markdown = runner.invoke(app, ["tune", str(a), str(b), *grid, "--holdout", "b"])
+    assert "**held out**" in markdown.stdout and "| centre_kf |" in markdown.stdout
+    wrong = runner.invoke(app, ["tune", str(a), str(b), *grid, "--holdout", "c"])
+    assert wrong.exit_code != 0 and "no session's name" in wrong.output

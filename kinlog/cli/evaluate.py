@@ -155,14 +155,30 @@ def tune_command(
     score: ScoreOption = "observed",
     body: BodyOption = None,
     top: Annotated[int, typer.Option(help="Candidates shown per method.")] = 5,
+    holdout: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--holdout",
+            help="Session name (the manifest's) left out of the search and scored with each "
+            "method's best from the others (repeat for more).",
+        ),
+    ] = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Grid-search fusion config fields against mocap, each method on its own; write each
     method's best config as TOML and print the ranking."""
     import math
 
+    from kinlog.evaluate.metrics import json_number
     from kinlog.evaluate.run import method_names, session_evaluators
-    from kinlog.evaluate.tune import parse_grid, tune, write_best
+    from kinlog.evaluate.tune import (
+        holdout_markdown,
+        holdout_scores,
+        parse_grid,
+        split_holdout,
+        tune,
+        write_best,
+    )
     from kinlog.session.directory import open_session
 
     names = method_names(split_methods(methods) or None)
@@ -170,11 +186,20 @@ def tune_command(
     parsed = parse_grid(grid, base)
     options = _options(mocap, align, align_to, body, score)
     evaluators = session_evaluators([open_session(d) for d in sessions], options, base)
+    tuned_on, held = split_holdout(evaluators, holdout or [])
     combos = math.prod(len(values) for values in parsed.values())
-    say(f"tuning {', '.join(names)} over {combos} combinations on {len(sessions)} session(s)")
-    result = tune(evaluators, names, parsed, base)
+    say(f"tuning {', '.join(names)} over {combos} combinations on {len(tuned_on)} session(s)")
+    result = tune(tuned_on, names, parsed, base)
     files = write_best(result, output)
+    scores = holdout_scores(held, result) if held else None
     if json_out:
-        emit_json(result.to_dict(files))
+        doc = result.to_dict(files)
+        if scores is not None:
+            doc["holdout"] = {
+                m: {k: json_number(v) for k, v in per.items()} for m, per in scores.items()
+            }
+        emit_json(doc)
     else:
         print(result.to_markdown(files, top))
+        if scores is not None:
+            print(holdout_markdown(scores))

@@ -8,6 +8,10 @@ combination (METHOD.md: "tune each method's q on its own before comparing"). Met
 told which fields they read: one that reads none of the grid's keys scores the same for every
 combination, the ranking shows the tie, and ties go to the earliest combination in grid order.
 
+With hold-out (``kinlog tune --holdout NAME``), the named sessions take no part in the search:
+each method's best combination, chosen on the other sessions, is then scored on the held-out
+ones, so the comparison of tuned methods is on data none was tuned on (`holdout_scores`).
+
 Results are one file per method, ``DIR/best_<method>.toml`` (``kinlog.config`` format, a
 ``[fusion]`` table), each usable as it is by ``kinlog fuse --config`` and read back for every
 method at once by ``kinlog evaluate --tuned DIR``.
@@ -175,6 +179,55 @@ def tune(
             scores[method].append(Candidate(values, config, mean, per_session))
     # sorted() is stable: equal scores keep grid order, so ties go to the earliest combination.
     return TuneResult(grid, {m: sorted(c, key=_rank_key) for m, c in scores.items()})
+
+
+def split_holdout(
+    evaluators: Sequence[SessionEvaluator], holdout: Sequence[str]
+) -> tuple[list[SessionEvaluator], list[SessionEvaluator]]:
+    """``evaluators`` split into (tuned on, held out) by session name; `KinlogError` when a
+    held-out name is no session's, or when nothing would be left to tune on."""
+    names = {e.session.manifest.name for e in evaluators}
+    unknown = sorted(set(holdout) - names)
+    if unknown:
+        known = ", ".join(sorted(names))
+        raise KinlogError(f"--holdout {unknown[0]!r} is no session's name; sessions: {known}")
+    tuned = [e for e in evaluators if e.session.manifest.name not in holdout]
+    held = [e for e in evaluators if e.session.manifest.name in holdout]
+    if not tuned:
+        raise KinlogError("--holdout leaves no session to tune on")
+    return tuned, held
+
+
+def holdout_scores(
+    held: Sequence[SessionEvaluator], result: TuneResult
+) -> dict[str, dict[str, float]]:
+    """Per method, its best combination's mean 3D error (cm) on each held-out session, and
+    their mean under ``"mean"``: one lockstep pass per session, every method with its own best
+    config."""
+    configs = {m: result.best(m).config for m in result.rankings}
+    scores: dict[str, dict[str, float]] = {m: {} for m in configs}
+    for evaluator in held:
+        run = evaluator.run(configs)
+        for method in configs:
+            scores[method][run.name] = run.methods[method].overall.mean_cm
+    for per_session in scores.values():
+        values = list(per_session.values())
+        per_session["mean"] = sum(values) / len(values) if values else math.nan
+    return scores
+
+
+def holdout_markdown(scores: Mapping[str, Mapping[str, float]]) -> str:
+    """The held-out scores as a table: a row per method, a column per held-out session."""
+    sessions = [s for s in next(iter(scores.values())) if s != "mean"]
+    lines = [
+        "**held out** (each method at its best on the other sessions), mean cm:\n",
+        "| method | " + " | ".join(sessions) + " | mean |",
+        "|---|" + "---:|" * (len(sessions) + 1),
+    ]
+    for method, per_session in scores.items():
+        cells = " | ".join(format_cell(per_session[s], 3) for s in [*sessions, "mean"])
+        lines.append(f"| {method} | {cells} |")
+    return "\n".join(lines) + "\n"
 
 
 def best_config_path(directory: Path, method: str) -> Path:
