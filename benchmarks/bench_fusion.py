@@ -4,9 +4,10 @@ the filterpy reference, for the ``default`` and ``paper`` presets; and the kerne
 Everything runs in this process on the same generated recording: a 25-joint Kinect v2 body
 standing 3 m from the centre of 5 sensors on a half circle (the paper's rig), turning about, its
 limbs swinging, so that sensors behind it report mirrored left/right limbs, as a Kinect does.
-Every method gets the rig's geometry, so swap correction and the adaptive vote threshold run
-(with ``default``; ``paper`` has them off). The recording has what real ones have: joints resting
-and swinging fast (so consensus scoring runs), noise growing with depth, outliers, 10 %
+Every method gets the rig's geometry (with the skeleton's bones and feet), so swap correction,
+the adaptive vote threshold, restart facing, adaptive process noise, track recovery and
+skeleton-aware coasting all run (with ``default``; ``paper`` has them off). The recording has
+what real ones have: joints resting and swinging fast (so consensus scoring runs), noise growing with depth, outliers, 10 %
 dropouts (NaN, invalid), inferred joints, and frames skipped now and then. Every intermediate is
 computed (the kernel has no lighter mode).
 
@@ -63,6 +64,12 @@ BODY = np.array(
 LEFT_RIGHT = np.array([[4, 8], [5, 9], [6, 10], [7, 11], [12, 16], [13, 17], [14, 18], [15, 19],
                        [21, 23], [22, 24]])  # fmt: skip
 TORSO = np.array([4, 8, 12, 16])
+BONES = np.array([[0, 1], [1, 20], [20, 2], [2, 3], [20, 4], [4, 5], [5, 6], [6, 7], [7, 21],
+                  [6, 22], [20, 8], [8, 9], [9, 10], [10, 11], [11, 23], [10, 24], [0, 12],
+                  [12, 13], [13, 14], [14, 15], [0, 16], [16, 17], [17, 18], [18, 19]])  # fmt: skip
+"""(parent, child) of the Kinect v2 skeleton: what skeleton-aware coasting keeps joints to."""
+FEET = np.array([[14, 15], [18, 19]])
+"""(ankle, foot): the label-free facing cue at a restart."""
 CENTRE = np.array([0.0, 0.0, 3.0])
 
 
@@ -71,7 +78,7 @@ def rig(n_sensors: int, radius: float = 3.0) -> SensorGeometry:
     middle one at the origin looking along +z (the global frame is its frame)."""
     angles = np.linspace(-np.pi / 2, np.pi / 2, n_sensors) if n_sensors > 1 else np.zeros(1)
     outward = np.stack([np.sin(angles), np.zeros_like(angles), -np.cos(angles)], axis=1)
-    return SensorGeometry(LEFT_RIGHT, TORSO, CENTRE + radius * outward, -outward)
+    return SensorGeometry(LEFT_RIGHT, TORSO, CENTRE + radius * outward, -outward, BONES, FEET)
 
 
 def _mirror() -> np.ndarray:
