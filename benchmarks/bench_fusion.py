@@ -7,8 +7,9 @@ limbs swinging, so that sensors behind it report mirrored left/right limbs, as a
 Every method gets the rig's geometry (with the skeleton's bones and feet), so swap correction,
 the adaptive vote threshold, restart facing, adaptive process noise, track recovery and
 skeleton-aware coasting all run (with ``default``; ``paper`` has them off). The recording has
-what real ones have: joints resting and swinging fast (so consensus scoring runs), noise growing with depth, outliers, 10 %
-dropouts (NaN, invalid), inferred joints, and frames skipped now and then. Every intermediate is
+what real ones have: joints resting and swinging fast (so consensus scoring runs), noise
+growing with depth, outliers, 10 % dropouts (NaN, invalid), inferred joints, and frames skipped
+now and then. Every intermediate is
 computed (the kernel has no lighter mode).
 
 - ``session_fps``: ``run_block`` over the whole recording in blocks of 1024 frames (how kinlog
