@@ -95,10 +95,18 @@ def test_fusion_state_stays_finite_and_p_positive_definite(config, groups, data)
         np.testing.assert_array_equal(np.isfinite(result.theta), voted)
         assert (result.theta[voted] >= config.theta_f).all()
         np.testing.assert_array_equal(np.isfinite(result.noise), observed)
-        np.testing.assert_array_equal(result.vote != 0, observed & ~result.reinitialised)
+        # a recovered joint voted (it had a prediction) before it restarted
+        restarted_unscored = result.reinitialised & ~result.recovered
+        np.testing.assert_array_equal(result.vote != 0, observed & ~restarted_unscored)
         assert (result.noise[observed] > 0).all()
         np.testing.assert_array_equal(np.isfinite(result.fused_noise), observed.any(axis=0))
-        np.testing.assert_array_equal(np.isfinite(result.position).all(axis=1), ever_seen)
+        # an estimate where observed now, or predicted (within the coasting horizon, with
+        # skeleton-aware coasting; whenever ever seen, without)
+        assert not (result.predicted & ~ever_seen).any()
+        estimated = observed.any(axis=0) | result.predicted
+        np.testing.assert_array_equal(np.isfinite(result.position).all(axis=1), estimated)
+        if not config.skeleton_coasting:
+            np.testing.assert_array_equal(estimated, ever_seen)
 
 
 @settings(max_examples=30, deadline=None)
