@@ -161,6 +161,8 @@ class BlockResult(NamedTuple):
     """(n, J) bool."""
     bone_length: np.ndarray
     """(n, J) float64."""
+    mirror_recovered: np.ndarray
+    """(n, J) bool."""
 
     @classmethod
     def empty(cls, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
@@ -191,6 +193,7 @@ class BlockResult(NamedTuple):
             recovered=np.empty(per_joint, dtype=np.bool_),
             predicted=np.empty(per_joint, dtype=np.bool_),
             bone_length=np.empty(per_joint),
+            mirror_recovered=np.empty(per_joint, dtype=np.bool_),
         )
 
     @property
@@ -224,6 +227,7 @@ class BlockResult(NamedTuple):
             recovered=self.recovered[k],
             predicted=self.predicted[k],
             bone_length=self.bone_length[k],
+            mirror_recovered=self.mirror_recovered[k],
         )
 
     def as_dict(self) -> dict[str, np.ndarray]:
@@ -278,6 +282,9 @@ class FilterState(NamedTuple):
     bone_length: np.ndarray
     """(J,) float64 running median of the distance to the parent joint, m (NaN until both
     were fused in one frame, and for a root)."""
+    mirrored: np.ndarray
+    """(1,) int64 frames in a row the feet showed the body facing against the predicted torso
+    (facing recovery)."""
 
     @classmethod
     def start(cls, config: FusionConfig, n_joints: int) -> FilterState:
@@ -297,6 +304,7 @@ class FilterState(NamedTuple):
             nis=np.ones(n_joints),
             disagreed=np.zeros(n_joints, dtype=np.int64),
             bone_length=np.full(n_joints, np.nan),
+            mirrored=np.zeros(1, dtype=np.int64),
         )
 
     def covariances(self, constant_velocity: bool) -> np.ndarray:
@@ -420,6 +428,7 @@ class KernelParams(NamedTuple):
     """``adaptive_theta`` and the method has a rig."""
     restart_facing: bool
     facing_feet_min_m: float
+    facing_recovery_frames: int
     depth_noise_a: float
     depth_noise_b: float
     adaptive_theta_k: float
@@ -487,6 +496,7 @@ def kernel_params(
         adaptive_theta=geometry and config.adaptive_theta,
         restart_facing=geometry and config.restart_facing,
         facing_feet_min_m=float(config.facing_feet_min_m),
+        facing_recovery_frames=int(config.facing_recovery_frames),
         depth_noise_a=float(config.depth_noise_a),
         depth_noise_b=float(config.depth_noise_b),
         adaptive_theta_k=float(config.adaptive_theta_k),

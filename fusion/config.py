@@ -119,6 +119,13 @@ class FusionConfig:
     feet to decide the facing at a restart, m. 0.05: one foot seen by one sensor is about
     0.1 m; less means the feet were not seen (or point up), and the torso normals decide."""
 
+    facing_recovery_frames: int = 5
+    """With restart facing, frames in a row the feet must show the body facing against the
+    predicted torso before the track is taken as mirrored and every left/right pair's state
+    exchanged (facing recovery), frames. 5 (1/6 s): a foot mistracked for a frame or two does
+    not flip a body; a body mirrored since a restart seen only from behind is put right within
+    0.2 s of the first frame its feet are seen."""
+
     depth_noise_a: float = 0.01
     """Constant term of the depth noise model sigma(z) = a + b z^2, m: the standard deviation of a
     Kinect joint's position along the sensor's axis at close range. [ours] 1 cm, the jitter of a
@@ -340,6 +347,7 @@ _POSITIVE = (
     "nominal_dt_s",
     "adaptive_theta_k",
     "facing_feet_min_m",
+    "facing_recovery_frames",
     "gated_reinit_frames",
     "gated_q_accel",
     "gated_q_position",

@@ -464,11 +464,57 @@ def observed_facing(
     ux, uy, uz = ux / up, uy / up, uz / up
     along = fx * ux + fy * uy + fz * uz
     fx, fy, fz = fx - along * ux, fy - along * uy, fz - along * uz
+    facing[0] = 2.0  # the feet decide
     if math.sqrt(fx * fx + fy * fy + fz * fz) < cfg.facing_feet_min_m:
         fx, fy, fz = nx, ny, nz
-    facing[0] = 1.0
+        facing[0] = 1.0  # the torso normals decide
     facing[1], facing[2], facing[3] = fx, fy, fz
     facing[4], facing[5], facing[6] = cx / views, cy / views, cz / views
+
+
+@equation
+def mirror_recovery(state: FilterState, facing: np.ndarray, fresh: np.ndarray, rig: Rig,
+                    cfg: KernelParams) -> bool:  # fmt: skip
+    """Facing recovery: count the frames in a row in which the feet show a facing (``facing``
+    decided by the feet) opposite to the predicted torso's normal (all four torso joints
+    fresh); at ``facing_recovery_frames`` the state is mirrored: exchange the filter state of
+    every left/right pair, and return True."""
+    if facing[0] != 2.0:
+        return False
+    for t in range(4):
+        if not fresh[rig.torso[t]]:
+            state.mirrored[0] = 0
+            return False
+    p = state.position
+    ls, rs, lh, rh = rig.torso[0], rig.torso[1], rig.torso[2], rig.torso[3]
+    left = facing[1:4]
+    dot = 0.0
+    lx = p[ls, 0] - p[rs, 0] + p[lh, 0] - p[rh, 0]
+    ly = p[ls, 1] - p[rs, 1] + p[lh, 1] - p[rh, 1]
+    lz = p[ls, 2] - p[rs, 2] + p[lh, 2] - p[rh, 2]
+    ux = p[ls, 0] + p[rs, 0] - p[lh, 0] - p[rh, 0]
+    uy = p[ls, 1] + p[rs, 1] - p[lh, 1] - p[rh, 1]
+    uz = p[ls, 2] + p[rs, 2] - p[lh, 2] - p[rh, 2]
+    dot = (ly * uz - lz * uy) * left[0] + (lz * ux - lx * uz) * left[1]
+    dot += (lx * uy - ly * ux) * left[2]
+    if dot < 0.0:
+        state.mirrored[0] += 1
+    else:
+        state.mirrored[0] = 0
+    if state.mirrored[0] < cfg.facing_recovery_frames:
+        return False
+    state.mirrored[0] = 0
+    for j in range(rig.mirror.shape[0]):
+        m = rig.mirror[j]
+        if m <= j:
+            continue
+        for a in range(3):
+            state.position[j, a], state.position[m, a] = state.position[m, a], state.position[j, a]
+            state.velocity[j, a], state.velocity[m, a] = state.velocity[m, a], state.velocity[j, a]
+        state.pp[j], state.pp[m] = state.pp[m], state.pp[j]
+        state.pv[j], state.pv[m] = state.pv[m], state.pv[j]
+        state.vv[j], state.vv[m] = state.vv[m], state.vv[j]
+    return True
 
 
 @equation
@@ -561,6 +607,11 @@ def fusion_frame(
     facing[0] = 0.0
     if cfg.swap_correction and cfg.restart_facing:
         observed_facing(frames, k, reported, rig, facing, cfg)
+        exchanged = mirror_recovery(state, facing, fresh, rig, cfg)
+    else:
+        exchanged = False
+    for j in range(n_joints):
+        out.mirror_recovered[o, j] = exchanged and rig.mirror[j] != j
     for s in range(n_sensors):
         swapped = cfg.swap_correction and swap_decision(
             frames, k, s, reported, fresh, state, rig, facing, cfg
@@ -760,6 +811,7 @@ def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
             out.theta[o, s, j] = out.noise[o, s, j] = NAN
             out.vote[o, s, j] = 0
     for j in range(n_joints):
+        out.mirror_recovered[o, j] = False
         out.fast[o, j] = False
         out.recovered[o, j] = out.predicted[o, j] = False
         out.process_noise[o, j] = out.bone_length[o, j] = NAN

@@ -64,6 +64,8 @@ class FilterpyReference:
         """Each joint's own q_accel (adaptive process noise)."""
         self._nis = [1.0] * n_joints
         self._disagreed = [0] * n_joints
+        self._mirrored = 0
+        """Frames in a row the feet showed a facing against the predicted torso's."""
         self._bone: list[float | None] = [None] * n_joints
         self._parent: dict[int, int] = {}
         if geometry is not None:
@@ -103,6 +105,10 @@ class FilterpyReference:
         for joint, kf in enumerate(self.filters):
             F, Q = self._transition(dt, joint)
             kf.predict(F=F, Q=Q)
+        if self._swaps and self.config.restart_facing:
+            fresh = [self._fresh(joint, group.t_ns) for joint in range(self.n_joints)]
+            if self._mirror_recovery(group, fresh):
+                result.mirror_recovered[list(self._partner)] = True
         if self._swaps:
             fresh = [self._fresh(joint, group.t_ns) for joint in range(self.n_joints)]
             for sensor in range(self.n_sensors):
@@ -205,11 +211,43 @@ class FilterpyReference:
             return self._faces_away(sensor)
         return self.config.restart_facing and self._behind_observed_facing(group, sensor)
 
+    def _mirror_recovery(self, group: FrameGroup, fresh: list[bool]) -> bool:
+        """Facing recovery: when the feet decide the observed facing and it points against
+        the predicted torso's normal (its four joints fresh) for facing_recovery_frames frames
+        in a row, exchange the filters' x and P of every left/right pair."""
+        observed = self._observed_facing(group)
+        if observed is None or not observed[0]:
+            return False
+        if not all(fresh[int(j)] for j in self._rig.torso):
+            self._mirrored = 0
+            return False
+        ls, rs, lh, rh = (self._predicted(int(j)) for j in self._rig.torso)
+        normal = np.cross(ls - rs + lh - rh, ls + rs - lh - rh)
+        self._mirrored = self._mirrored + 1 if float(np.dot(normal, observed[1])) < 0 else 0
+        if self._mirrored < self.config.facing_recovery_frames:
+            return False
+        self._mirrored = 0
+        for joint, partner in self._partner.items():
+            if joint < partner:
+                a, b = self.filters[joint], self.filters[partner]
+                a.x, b.x = b.x.copy(), a.x.copy()
+                a.P, b.P = b.P.copy(), a.P.copy()
+        return True
+
     def _behind_observed_facing(self, group: FrameGroup, sensor: int) -> bool:
-        """At a restart: the sensor is behind the facing this frame's observations show, by
-        label-free cues: up from the sum of shoulders minus hips over the sensors that see the
-        whole torso, forward from the feet (foot - ankle summed, across up) or, if they are
-        too short, from the sum of those sensors' unit torso normals."""
+        """At a restart: the sensor is behind the facing this frame's observations show."""
+        observed = self._observed_facing(group)
+        if observed is None:
+            return False
+        to_sensor = self._rig.sensor_positions[sensor] - observed[2]
+        return float(np.dot(to_sensor, observed[1])) < 0
+
+    def _observed_facing(self, group: FrameGroup) -> tuple[bool, np.ndarray, np.ndarray] | None:
+        """The facing this frame's observations show, by label-free cues, as (decided by the
+        feet, forward, torso centre), or None without a sensor that sees the whole torso: up
+        from the sum of shoulders minus hips over those sensors, forward from the feet
+        (foot - ankle summed, across up) or, if they are too short, from the sum of those
+        sensors' unit torso normals."""
         torso = [int(j) for j in self._rig.torso]
         views = [
             s
@@ -217,7 +255,7 @@ class FilterpyReference:
             if all(self._observed_z(group, s, j) is not None for j in torso)
         ]
         if not views:
-            return False
+            return None
         up, centre, normals = np.zeros(3), np.zeros(3), np.zeros(3)
         for s in views:
             ls, rs, lh, rh = (np.asarray(group.positions[s, j], dtype=float) for j in torso)
@@ -228,7 +266,7 @@ class FilterpyReference:
             if np.linalg.norm(normal) > 0:
                 normals += normal / np.linalg.norm(normal)
         if np.linalg.norm(up) == 0:
-            return False
+            return None
         up /= np.linalg.norm(up)
         feet = np.zeros(3)
         for s in range(self.n_sensors):
@@ -237,9 +275,8 @@ class FilterpyReference:
                 if za is not None and zf is not None:
                     feet += zf - za
         feet -= np.dot(feet, up) * up
-        forward = feet if np.linalg.norm(feet) >= self.config.facing_feet_min_m else normals
-        to_sensor = self._rig.sensor_positions[sensor] - centre / len(views)
-        return float(np.dot(to_sensor, forward)) < 0
+        by_feet = bool(np.linalg.norm(feet) >= self.config.facing_feet_min_m)
+        return by_feet, (feet if by_feet else normals), centre / len(views)
 
     def _faces_away(self, sensor: int) -> bool:
         """The predicted torso's normal (left x up, right-handed) points away from ``sensor``."""
@@ -480,4 +517,5 @@ def _empty_result(t_ns: int, dt: float, n_sensors: int, n_joints: int) -> StepRe
         recovered=np.zeros(n_joints, dtype=bool),
         predicted=np.zeros(n_joints, dtype=bool),
         bone_length=nan(n_joints),
+        mirror_recovered=np.zeros(n_joints, dtype=bool),
     )

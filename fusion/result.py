@@ -80,3 +80,7 @@ class StepResult:
     bone_length: np.ndarray
     """(J,) running median of the joint's distance to its parent, m (skeleton-aware coasting;
     NaN for a root, before it is learned, and without coasting)."""
+    mirror_recovered: np.ndarray
+    """(J,) bool: facing recovery exchanged this (paired) joint's state with its mirror's at
+    this frame (the feet showed the body facing against its predicted torso for
+    ``facing_recovery_frames`` frames)."""

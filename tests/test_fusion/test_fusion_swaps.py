@@ -296,3 +296,35 @@ def test_restart_facing_matches_the_reference(seed):
         np.testing.assert_allclose(result.position, expected.position, rtol=1e-9, atol=1e-9)
         restarts += int(result.reinitialised[rig.torso].all())
     assert restarts >= 3
+
+
+def test_a_body_restarted_mirrored_is_put_right_once_its_feet_are_seen():
+    """Facing recovery, by hand: the body is first seen by the two sensors behind it only,
+    without feet and with only their torso normals to go by, so it starts mirrored (both are
+    taken as reporting its front). From frame 3 every sensor sees it, feet included: the feet
+    show it facing against the predicted torso, and at the fifth such frame (7) every pair's
+    state is exchanged; from then on the left joints are on the left. The reference agrees."""
+    from fusion.reference import FilterpyReference
+
+    yaw = math.radians(290.0)  # sensors 2, 3, 4 behind
+    views, back = first_frame(yaw)
+    truth = pose(yaw, FOOTED)
+    rig = footed_rig(feet=True)
+    config = FusionConfig.preset("default")
+    engine = FusionStep(config, 5, len(FOOTED), rig)
+    reference = FilterpyReference(config, 5, len(FOOTED), rig)
+    only_back = np.where(back[:, None, None] & (np.arange(5) >= 3)[:, None, None], views, np.nan)
+    only_back[:, 15:] = np.nan  # no feet yet
+    for frame in range(12):
+        z = only_back if frame < 3 else views
+        group = make_group(frame * FRAME_NS, z)
+        expected, result = reference.step(group), engine.step(group)
+        np.testing.assert_array_equal(result.mirror_recovered, expected.mirror_recovered)
+        np.testing.assert_array_equal(result.swapped, expected.swapped)
+        np.testing.assert_allclose(result.position, expected.position, rtol=1e-9, atol=1e-9)
+        left = np.linalg.norm(result.position[7] - truth[7])
+        if frame == 2:
+            assert np.linalg.norm(result.position[7] - truth[8]) < 0.01  # mirrored
+        assert result.mirror_recovered.any() == (frame == 7)
+        if frame >= 8:
+            assert left < 0.05
