@@ -8,8 +8,9 @@ cached in ``--sessions``), then scores, on the joint-frames every method observe
 - ``paper`` and ``gated`` at their own tuned q (``q_position``, ``gated_q_accel``), tuned by
   leave-one-motion-out: for each motion the q is the one with the lowest mean error over the
   *other* motions, so no method is scored on the data it was tuned on;
-- ``default`` with adaptive process noise off at every fixed ``q_accel`` of the grid, to show
-  that the adaptive q is within reach of the best fixed q of each motion, and below every
+- ``default`` at every fixed ``q_accel`` of the grid (its adaptive q pinned there by
+  ``adaptive_q_start = adaptive_q_min = adaptive_q_max = q``; every other rule as shipped), to
+  show that the adaptive q is within reach of the best fixed q of each motion, and below every
   fixed q on the mean over motions.
 
 Prints markdown tables (mean 3D error, cm, mean over seeds); ``--json`` writes every number.
