@@ -9,8 +9,10 @@ so the ratio says what logging adds (and, on a loaded machine, is the fair compa
 both legs run in the same child). Target here: 10 minutes under 30 s and 1 GB, its peak
 memory within 25 % of the 1-minute one; the recording layout of issue #16 (trust weights,
 capped noise and flags, truth on the grid, error means, focus-joint entities) within 15 % of
-the layout before it in file size and in that ratio. ``--json`` also gives the uncompressed
-size per entity family (``sizes``), what each entity costs.
+the layout before it in file size and in that ratio. A second baseline, in the same child:
+reading the sources onto the grid alone plus sending the same chunks to Rerun alone; the
+target is record within 1.5x of those two together (``ratio_to_read_plus_send``). ``--json``
+also gives the uncompressed size per entity family (``sizes``), what each entity costs.
 
     python benchmarks/bench_record.py [--minutes 10] [--json]
 """
@@ -57,7 +59,29 @@ start = time.perf_counter()
 summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
                          truth=mocap_truth(session))
 record_s = time.perf_counter() - start
+# the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
+# the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
+# first, sent to a new file)
+session = open_session({path!r})
+start = time.perf_counter()
+plan = session.plan()
+for _ in session.frames(plan):
+    pass
+truth = mocap_truth(session)
+truth(plan.grid.times())
+read_s = time.perf_counter() - start
+import rerun as rr
+import rerun.chunk as rrc
+chunks = list(rrc.RrdReader({rrd!r}).stream())
+rec = rr.RecordingStream("kinlog-bench")
+rec.save({rrd!r} + ".resent")
+start = time.perf_counter()
+rec.send_chunks(chunks)
+rec.flush(timeout_sec=120)
+send_s = time.perf_counter() - start
+del chunks
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
+                  "read_only_s": read_s, "send_only_s": send_s,
                   "bytes": summary.bytes, "sizes": summary.sizes,
                   "peak_rss_mb": status("VmHWM") / 1024, "peak_anon_mb": anon[0] / 1024}}))
 """
@@ -74,6 +98,7 @@ def measure(folder: Path, minutes: float) -> dict[str, float]:
     out = json.loads(child(RECORD.format(path=str(session), rrd=str(folder / "r.rrd"))))
     out["frames_per_s"] = out["frames"] / out["record_s"]
     out["ratio_to_fuse_only"] = out["record_s"] / out["fuse_only_s"]
+    out["ratio_to_read_plus_send"] = out["record_s"] / (out["read_only_s"] + out["send_only_s"])
     return out
 
 
@@ -100,7 +125,9 @@ def main() -> None:
         print(
             f"{name:>7}: {r['frames']} frames in {r['record_s']:.1f} s "
             f"({r['frames_per_s']:.0f} frames/s, {r['ratio_to_fuse_only']:.2f}x fusing "
-            f"alone), {r['bytes'] / 1e6:.0f} MB file, peak {r['peak_rss_mb']:.0f} MB "
+            f"alone, {r['ratio_to_read_plus_send']:.2f}x reading ({r['read_only_s']:.1f} s) plus "
+            f"sending ({r['send_only_s']:.1f} s) alone), {r['bytes'] / 1e6:.0f} MB file, peak "
+            f"{r['peak_rss_mb']:.0f} MB "
             f"({r['peak_anon_mb']:.0f} MB anonymous)"
         )
     print(

@@ -86,9 +86,10 @@ def predict(state: FilterState, j: int, dt: float, cfg: KernelParams) -> None:
 
     Constant velocity, per axis F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]:
     p += dt v; pp += 2 dt pv + dt^2 vv + q dt^3/3; pv += dt vv + q dt^2/2; vv += q dt.
-    Position model: F = 1, Q = q_position dt: pp += q_position dt."""
+    Position model: F = 1, Q = q_position dt: pp += q_position dt. With adaptive process noise
+    q is the joint's own (``state.q``), else ``q_accel``."""
     if cfg.constant_velocity:
-        q = cfg.q_accel
+        q = state.q[j] if cfg.adaptive_process_noise else cfg.q_accel
         for a in range(3):
             state.position[j, a] += dt * state.velocity[j, a]
         pp, pv, vv = state.pp[j], state.pv[j], state.vv[j]
@@ -151,6 +152,109 @@ def publish_estimate(
     out.position_variance[o, j] = state.pp[j] if known else NAN
     out.velocity_variance[o, j] = state.vv[j] if has_velocity else NAN
     out.position_velocity_covariance[o, j] = state.pv[j] if has_velocity else NAN
+
+
+@equation
+def configured_q(cfg: KernelParams) -> float:
+    """The fixed process noise of the model: ``q_accel`` (constant velocity) or
+    ``q_position``."""
+    return cfg.q_accel if cfg.constant_velocity else cfg.q_position
+
+
+# ---------------------------------------------------------------------------------------------
+# Adaptive process noise, track recovery, skeleton-aware coasting (docs/method.md).
+
+
+@equation
+def adapt_process_noise(
+    state: FilterState, j: int, innovation: np.ndarray, predicted_pp: float,
+    nominal_information: float, cfg: KernelParams,
+) -> None:  # fmt: skip
+    """After an update: NIS = ||y||^2 / (3 (P-_pos + R0)), y the innovation, R0 = 1 /
+    ``nominal_information`` the fused noise had every observation been fully likely; smoothed,
+    nis = (1 - a) nis + a NIS; q *= clip(nis / target, 1 / step, step), within
+    [q_min, q_max]."""
+    y2 = innovation[0] ** 2 + innovation[1] ** 2 + innovation[2] ** 2
+    nis = y2 / (3.0 * (predicted_pp + 1.0 / nominal_information))
+    alpha = cfg.adaptive_q_smoothing
+    state.nis[j] = (1.0 - alpha) * state.nis[j] + alpha * nis
+    step = cfg.adaptive_q_max_step
+    factor = min(max(state.nis[j] / cfg.adaptive_q_target_nis, 1.0 / step), step)
+    state.q[j] = min(max(state.q[j] * factor, cfg.adaptive_q_min), cfg.adaptive_q_max)
+
+
+@equation
+def sensors_disagree(
+    z: np.ndarray, observed: np.ndarray, d2: np.ndarray, j: int, cfg: KernelParams
+) -> bool:
+    """Track recovery's test of one frame: joint ``j`` has at least two observations, each
+    within ``recovery_agreement_m`` of their mean, and every one's d2 (against the prediction)
+    above ``recovery_d2``."""
+    count = 0
+    mean_x = mean_y = mean_z = 0.0
+    for s in range(observed.shape[0]):
+        if observed[s, j]:
+            if not d2[s, j] > cfg.recovery_d2:
+                return False
+            count += 1
+            mean_x += z[s, j, 0]
+            mean_y += z[s, j, 1]
+            mean_z += z[s, j, 2]
+    if count < 2:
+        return False
+    mean_x, mean_y, mean_z = mean_x / count, mean_y / count, mean_z / count
+    limit = cfg.recovery_agreement_m * cfg.recovery_agreement_m
+    for s in range(observed.shape[0]):
+        if observed[s, j]:
+            dx, dy, dz = z[s, j, 0] - mean_x, z[s, j, 1] - mean_y, z[s, j, 2] - mean_z
+            if dx * dx + dy * dy + dz * dz > limit:
+                return False
+    return True
+
+
+@equation
+def learn_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> None:
+    """The online median of joint ``j``'s bone: the first length as it is, then a step of
+    ``bone_median_step_m`` towards each new one (stochastic approximation of the median)."""
+    if not math.isfinite(state.bone_length[j]):
+        state.bone_length[j] = length
+    elif length > state.bone_length[j]:
+        state.bone_length[j] += cfg.bone_median_step_m
+    elif length < state.bone_length[j]:
+        state.bone_length[j] -= cfg.bone_median_step_m
+
+
+@equation
+def coast(state: FilterState, j: int, parent: int, dt: float, cfg: KernelParams) -> None:
+    """An unobserved joint kept to the body: velocity (and its covariance) decayed by
+    f = exp(-dt / coast_velocity_time_s), v *= f, pv *= f, vv *= f^2 (the linear map
+    diag(1, f) of the state); then, with a parent and a learned bone length L, the position
+    put at distance L from the parent's estimate along the predicted direction."""
+    if cfg.constant_velocity:
+        f = math.exp(-dt / cfg.coast_velocity_time_s)
+        for a in range(3):
+            state.velocity[j, a] *= f
+        state.pv[j] *= f
+        state.vv[j] *= f * f
+    constrain_bone(state, j, parent, 1.0)
+
+
+@equation
+def constrain_bone(state: FilterState, j: int, parent: int, weight: float) -> None:
+    """Move joint ``j``'s position a fraction ``weight`` of the way to distance L (its learned
+    bone length) from its parent's estimate, along the line through both; nothing without a
+    parent, an estimate of it, or L."""
+    if parent < 0 or not state.initialised[parent] or not math.isfinite(state.bone_length[j]):
+        return
+    dx = state.position[j, 0] - state.position[parent, 0]
+    dy = state.position[j, 1] - state.position[parent, 1]
+    dz = state.position[j, 2] - state.position[parent, 2]
+    distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if distance > 0.0:
+        scale = 1.0 + weight * (state.bone_length[j] / distance - 1.0)
+        state.position[j, 0] = state.position[parent, 0] + dx * scale
+        state.position[j, 1] = state.position[parent, 1] + dy * scale
+        state.position[j, 2] = state.position[parent, 2] + dz * scale
 
 
 @equation
@@ -283,13 +387,16 @@ def swap_decision(
     fresh: np.ndarray,
     state: FilterState,
     rig: Rig,
+    facing: np.ndarray,
     cfg: KernelParams,
 ) -> bool:
     """Relabel sensor ``s``'s left/right joints: score each labelling of its paired
     observations by sum min(d2, -2 ln l_min) under the prediction (the negative log of the
     floored likelihood, doubled: lower is likelier), counting a joint only if it and its mirror
     are fresh, and keep the likelier; on a tie, relabel exactly when the predicted torso (all
-    four joints fresh) faces away from the sensor."""
+    four joints fresh) faces away from the sensor, or, with ``restart_facing`` and a torso
+    not fresh (the body restarts), when the sensor is behind the facing observed in this frame
+    (``facing``, from `observed_facing`)."""
     as_reported = relabelled = 0.0
     cap = cfg.likelihood_cap
     for j in range(observed.shape[1]):
@@ -305,8 +412,121 @@ def swap_decision(
         return relabelled < as_reported
     for t in range(4):
         if not fresh[rig.torso[t]]:
-            return False
+            return cfg.restart_facing and behind_observed_facing(facing, rig.sensor_positions[s])
     return facing_away(state.position, rig.torso, rig.sensor_positions[s])
+
+
+@equation
+def observed_facing(
+    frames: FrameBlock, k: int, reported: np.ndarray, rig: Rig, facing: np.ndarray,
+    cfg: KernelParams,
+) -> None:  # fmt: skip
+    """The body's facing from this frame's observations alone, by cues no mislabelling can
+    flip, into ``facing`` = [found, forward (3), centre (3)]: up = sum of (shoulders - hips)
+    over every sensor that sees all four torso joints (a left/right swap leaves the sum of both
+    sides as it is), centre the mean of those torso joints; forward the sum over sensors and
+    feet of foot - ankle (a swap relabels a foot with its own ankle) with its component along
+    up removed, when its length reaches ``facing_feet_min_m``; else the majority of the
+    sensors' own torso normals (left x up as each reports it, each normalised: a sensor that
+    sees the back reports the mirror normal, so the front views must outnumber it)."""
+    ux = uy = uz = cx = cy = cz = 0.0
+    fx = fy = fz = nx = ny = nz = 0.0
+    views = 0
+    ls, rs, lh, rh = rig.torso[0], rig.torso[1], rig.torso[2], rig.torso[3]
+    for s in range(reported.shape[0]):
+        if reported[s, ls] and reported[s, rs] and reported[s, lh] and reported[s, rh]:
+            p = frames.positions[k, s]
+            views += 1
+            sx = p[ls, 0] + p[rs, 0] - p[lh, 0] - p[rh, 0]
+            sy = p[ls, 1] + p[rs, 1] - p[lh, 1] - p[rh, 1]
+            sz = p[ls, 2] + p[rs, 2] - p[lh, 2] - p[rh, 2]
+            ux, uy, uz = ux + sx, uy + sy, uz + sz
+            cx += (p[ls, 0] + p[rs, 0] + p[lh, 0] + p[rh, 0]) / 4
+            cy += (p[ls, 1] + p[rs, 1] + p[lh, 1] + p[rh, 1]) / 4
+            cz += (p[ls, 2] + p[rs, 2] + p[lh, 2] + p[rh, 2]) / 4
+            lx = p[ls, 0] - p[rs, 0] + p[lh, 0] - p[rh, 0]
+            ly = p[ls, 1] - p[rs, 1] + p[lh, 1] - p[rh, 1]
+            lz = p[ls, 2] - p[rs, 2] + p[lh, 2] - p[rh, 2]
+            mx, my, mz = ly * sz - lz * sy, lz * sx - lx * sz, lx * sy - ly * sx
+            norm = math.sqrt(mx * mx + my * my + mz * mz)
+            if norm > 0.0:
+                nx, ny, nz = nx + mx / norm, ny + my / norm, nz + mz / norm
+        for f in range(rig.feet.shape[0]):
+            ankle, foot = rig.feet[f, 0], rig.feet[f, 1]
+            if reported[s, ankle] and reported[s, foot]:
+                fx += frames.positions[k, s, foot, 0] - frames.positions[k, s, ankle, 0]
+                fy += frames.positions[k, s, foot, 1] - frames.positions[k, s, ankle, 1]
+                fz += frames.positions[k, s, foot, 2] - frames.positions[k, s, ankle, 2]
+    up = math.sqrt(ux * ux + uy * uy + uz * uz)
+    facing[0] = 0.0
+    if views == 0 or up == 0.0:
+        return
+    ux, uy, uz = ux / up, uy / up, uz / up
+    along = fx * ux + fy * uy + fz * uz
+    fx, fy, fz = fx - along * ux, fy - along * uy, fz - along * uz
+    facing[0] = 2.0  # the feet decide
+    if math.sqrt(fx * fx + fy * fy + fz * fz) < cfg.facing_feet_min_m:
+        fx, fy, fz = nx, ny, nz
+        facing[0] = 1.0  # the torso normals decide
+    facing[1], facing[2], facing[3] = fx, fy, fz
+    facing[4], facing[5], facing[6] = cx / views, cy / views, cz / views
+
+
+@equation
+def mirror_recovery(state: FilterState, facing: np.ndarray, fresh: np.ndarray, rig: Rig,
+                    cfg: KernelParams) -> bool:  # fmt: skip
+    """Facing recovery: count the frames in a row in which the feet show a facing (``facing``
+    decided by the feet) opposite to the predicted torso's normal (all four torso joints
+    fresh); at ``facing_recovery_frames`` the state is mirrored: exchange the filter state of
+    every left/right pair, and return True."""
+    if facing[0] != 2.0:
+        return False
+    for t in range(4):
+        if not fresh[rig.torso[t]]:
+            state.mirrored[0] = 0
+            return False
+    p = state.position
+    ls, rs, lh, rh = rig.torso[0], rig.torso[1], rig.torso[2], rig.torso[3]
+    left = facing[1:4]
+    dot = 0.0
+    lx = p[ls, 0] - p[rs, 0] + p[lh, 0] - p[rh, 0]
+    ly = p[ls, 1] - p[rs, 1] + p[lh, 1] - p[rh, 1]
+    lz = p[ls, 2] - p[rs, 2] + p[lh, 2] - p[rh, 2]
+    ux = p[ls, 0] + p[rs, 0] - p[lh, 0] - p[rh, 0]
+    uy = p[ls, 1] + p[rs, 1] - p[lh, 1] - p[rh, 1]
+    uz = p[ls, 2] + p[rs, 2] - p[lh, 2] - p[rh, 2]
+    dot = (ly * uz - lz * uy) * left[0] + (lz * ux - lx * uz) * left[1]
+    dot += (lx * uy - ly * ux) * left[2]
+    if dot < 0.0:
+        state.mirrored[0] += 1
+    else:
+        state.mirrored[0] = 0
+    if state.mirrored[0] < cfg.facing_recovery_frames:
+        return False
+    state.mirrored[0] = 0
+    for j in range(rig.mirror.shape[0]):
+        m = rig.mirror[j]
+        if m <= j:
+            continue
+        for a in range(3):
+            state.position[j, a], state.position[m, a] = state.position[m, a], state.position[j, a]
+            state.velocity[j, a], state.velocity[m, a] = state.velocity[m, a], state.velocity[j, a]
+        state.pp[j], state.pp[m] = state.pp[m], state.pp[j]
+        state.pv[j], state.pv[m] = state.pv[m], state.pv[j]
+        state.vv[j], state.vv[m] = state.vv[m], state.vv[j]
+    return True
+
+
+@equation
+def behind_observed_facing(facing: np.ndarray, sensor: np.ndarray) -> bool:
+    """The sensor lies behind the observed facing (`observed_facing`): the direction from
+    the observed torso centre to it has a negative component along the forward direction."""
+    if facing[0] == 0.0:
+        return False
+    dot = 0.0
+    for a in range(3):
+        dot += (sensor[a] - facing[4 + a]) * facing[1 + a]
+    return bool(dot < 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,8 +556,8 @@ def fusion_block(
 def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
-    relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,) and the
-    weighted sum of a joint's observations (3,)."""
+    relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,), the
+    weighted sum of a joint's observations (3,) and the observed facing (7,)."""
     return (
         np.empty((n_joints, 3)),
         np.empty((n_sensors, n_joints), dtype=np.bool_),
@@ -348,6 +568,7 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
         np.empty((n_sensors, n_joints), dtype=np.uint8),
         np.empty(3),
         np.empty(3),
+        np.zeros(7),
     )
 
 
@@ -364,7 +585,9 @@ def fusion_frame(
 ) -> None:
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
-    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum = scratch
+    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing = (
+        scratch
+    )
     n_sensors, n_joints = observed.shape
     t_ns = frames.t_ns[k]
 
@@ -381,9 +604,17 @@ def fusion_frame(
     for s in range(n_sensors):
         for j in range(n_joints):
             reported[s, j] = is_observation(frames, k, s, j)
+    facing[0] = 0.0
+    if cfg.swap_correction and cfg.restart_facing:
+        observed_facing(frames, k, reported, rig, facing, cfg)
+        exchanged = mirror_recovery(state, facing, fresh, rig, cfg)
+    else:
+        exchanged = False
+    for j in range(n_joints):
+        out.mirror_recovered[o, j] = exchanged and rig.mirror[j] != j
     for s in range(n_sensors):
         swapped = cfg.swap_correction and swap_decision(
-            frames, k, s, reported, fresh, state, rig, cfg
+            frames, k, s, reported, fresh, state, rig, facing, cfg
         )
         out.swapped[o, s] = swapped
         for j in range(n_joints):
@@ -473,8 +704,67 @@ def fusion_frame(
         for a in range(3):
             out.fused_measurement[o, j, a] = weighted_sum[a] * fused_noise
 
-        # 9. Update with the fused measurement; restart a due joint there.
-        correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
+        # 9a. Track recovery: sensors agreeing among themselves, none with the prediction, for
+        # recovery_frames frames in a row: restart there.
+        recovering = False
+        if cfg.track_recovery and seen and not due:
+            if sensors_disagree(z, observed, out.d2[o], j, cfg):
+                state.disagreed[j] += 1
+            else:
+                state.disagreed[j] = 0
+            recovering = state.disagreed[j] >= cfg.recovery_frames
+        if recovering or due:
+            state.disagreed[j] = 0
+        out.recovered[o, j] = recovering
+        out.reinitialised[o, j] = due or recovering
+
+        # 9. Update with the fused measurement; restart a due (or recovering) joint there.
+        predicted_pp = state.pp[j]
+        correct(state, j, seen, due or recovering, information, weighted_sum, out, o, cfg)
+
+        # 9b. Adaptive process noise from the normalised innovation squared.
+        if cfg.adaptive_process_noise and seen and not (due or recovering):
+            nominal = 0.0
+            for s in range(n_sensors):
+                if observed[s, j]:
+                    nominal += 1.0 / inferred_noise(cfg.r0, tracking[s, j], cfg)
+            adapt_process_noise(state, j, out.innovation[o, j], predicted_pp, nominal, cfg)
+        out.process_noise[o, j] = state.q[j] if cfg.adaptive_process_noise else configured_q(cfg)
+        out.predicted[o, j] = state.initialised[j] and not seen
+
+    # 10. Skeleton-aware coasting, parents first: learn the bones of the joints fused now,
+    # keep the unobserved ones to the body, and drop those past the horizon.
+    if cfg.skeleton_coasting:
+        for i in range(n_joints):
+            j = rig.order[i]
+            parent = rig.parent[j]
+            out.bone_length[o, j] = NAN
+            if parent < 0:
+                pass
+            elif math.isfinite(out.fused_measurement[o, j, 0]) and math.isfinite(
+                out.fused_measurement[o, parent, 0]
+            ):
+                length = math.sqrt(
+                    squared_distance(out.fused_measurement[o, j], out.fused_measurement[o, parent])
+                )
+                learn_bone(state, j, length, cfg)
+            out.bone_length[o, j] = state.bone_length[j]
+            if not out.predicted[o, j]:
+                if cfg.bone_constraint and state.initialised[j]:
+                    constrain_bone(state, j, parent, cfg.bone_constraint_weight)
+                    publish_estimate(state, j, out, o, cfg)
+                continue
+            coast(state, j, parent, dt, cfg)
+            publish_estimate(state, j, out, o, cfg)
+            if state.last_seen_ns[j] < t_ns - cfg.coast_horizon_ns:
+                out.predicted[o, j] = False
+                for a in range(3):
+                    out.position[o, j, a] = out.velocity[o, j, a] = NAN
+                out.position_variance[o, j] = out.velocity_variance[o, j] = NAN
+                out.position_velocity_covariance[o, j] = NAN
+    else:
+        for j in range(n_joints):
+            out.bone_length[o, j] = NAN
 
 
 @equation
@@ -521,7 +811,10 @@ def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
             out.theta[o, s, j] = out.noise[o, s, j] = NAN
             out.vote[o, s, j] = 0
     for j in range(n_joints):
+        out.mirror_recovered[o, j] = False
         out.fast[o, j] = False
+        out.recovered[o, j] = out.predicted[o, j] = False
+        out.process_noise[o, j] = out.bone_length[o, j] = NAN
 
 
 @njit(cache=True)
@@ -605,6 +898,8 @@ def centre_kf_block(
                 out.fused_measurement[o, j, a] = z
                 weighted_sum[a] = z * information if seen else 0.0
             correct(state, j, seen, due, information, weighted_sum, out, o, cfg)
+            out.process_noise[o, j] = configured_q(cfg)
+            out.predicted[o, j] = state.initialised[j] and not seen
 
 
 @njit(cache=True)
@@ -676,6 +971,8 @@ def gated_block(
                 out.fused_measurement[o, j, a] = fused
             out.fused_noise[o, j] = cfg.r0 / count if count > 0 else NAN
             correct(state, j, count > 0, restarting, information, weighted_sum, out, o, cfg)
+            out.process_noise[o, j] = configured_q(cfg)
+            out.predicted[o, j] = state.initialised[j] and count == 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -769,18 +1066,24 @@ def run_gated(
 
 
 @njit(cache=True)
-def rts_smooth(history: History, constant_velocity: bool, q: float) -> None:
+def rts_smooth(history: History, constant_velocity: bool) -> None:
     """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
     velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:
     with P-_{k+1} = F P_k F^T + Q over dt_{k+1} and C = P_k F^T (P-_{k+1})^-1,
     x_k += C (xs_{k+1} - F x_k) and P_k += C (Ps_{k+1} - P-_{k+1}) C^T, for the joints whose
-    frame k has an estimate and whose frame k+1 did not restart (a restart breaks the chain)."""
+    frame k has an estimate and whose frame k+1 did not restart (a restart breaks the chain)
+    and has one. q is ``history.q[k, j]``, the joint's process noise out of frame k."""
     n_frames, n_joints = history.pp.shape
     for k in range(n_frames - 2, -1, -1):
         dt = history.dt_s[k + 1]
         for j in range(n_joints):
-            if history.restarted[k + 1, j] or not math.isfinite(history.pp[k, j]):
+            if (
+                history.restarted[k + 1, j]
+                or not math.isfinite(history.pp[k, j])
+                or not math.isfinite(history.pp[k + 1, j])
+            ):
                 continue
+            q = history.q[k, j]
             if not constant_velocity:  # F = 1, Q = q dt: all scalars
                 p = history.pp[k, j]
                 ahead_variance = p + q * dt

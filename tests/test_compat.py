@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 import kinlog
 from converters.arrow_file import ArrowReader
 from converters.schema import positions_array
+from fusion import FusionConfig
 from kinlog.cli import app
 from kinlog.errors import KinlogError
 from kinlog.session.manifest import MANIFEST_NAME, MANIFEST_VERSION, load_manifest
@@ -40,10 +41,13 @@ def test_a_010_session_fuses_like_its_own_fused_file(
 ) -> None:
     """0.1.0 fused both Kinects of an identity-transform session; now an identity transform is
     a placeholder (an uncalibrated sensor, left out with a warning). Marked as given
-    extrinsics, the old session fuses exactly as 0.1.0 did."""
+    extrinsics, the old session fuses exactly as 0.1.0 did, at 0.1.0's fixed q_accel = 1
+    (q is adaptive now; pinning its bounds there gives the old filter back, and the other
+    new rules do not act on this clean take)."""
+    fixed_q = FusionConfig(adaptive_q_start=1.0, adaptive_q_min=1.0, adaptive_q_max=1.0)
     with ArrowReader(OLD / "fused.arrow") as reader:
         before = positions_array(reader.read_all())
-    alone = kinlog.open_session(old_session).fuse("default")
+    alone = kinlog.open_session(old_session).fuse("default", fixed_q)
     assert "kinect1 is not calibrated and left out of fusion" in capfd.readouterr().err
     assert alone.position.shape == before.shape == (60, 25, 3)
     manifest = old_session / MANIFEST_NAME
@@ -51,7 +55,7 @@ def test_a_010_session_fuses_like_its_own_fused_file(
         'name = "kinect1"\n', 'name = "kinect1"\ntransform_source = "given"\n'
     )
     manifest.write_text(text)
-    both = kinlog.open_session(old_session).fuse("default")
+    both = kinlog.open_session(old_session).fuse("default", fixed_q)
     np.testing.assert_allclose(both.position, before, atol=1e-5)  # float32 on disk
     assert not np.allclose(alone.position, before, atol=1e-5)  # one sensor is not two
 

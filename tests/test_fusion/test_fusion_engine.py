@@ -14,6 +14,7 @@ from fusion import (
     FusionConfig,
     FusionError,
     FusionStep,
+    SensorGeometry,
     StepResult,
     TrackingState,
 )
@@ -27,9 +28,11 @@ PAPER = FusionConfig.preset("paper")
 
 def cv_prior(config: FusionConfig, dt: float = DT) -> float:
     """Predicted position variance one step after a (re)initialisation, constant velocity:
-    pp + 2 dt pv + dt^2 vv + q dt^3 / 3 with pv = 0."""
+    pp + 2 dt pv + dt^2 vv + q dt^3 / 3 with pv = 0; q is ``adaptive_q_start`` with adaptive
+    process noise (a joint's first prediction), else ``q_accel``."""
     p0, v0 = config.initial_position_variance, config.initial_velocity_variance
-    return p0 + dt * dt * v0 + config.q_accel * dt**3 / 3
+    q = config.adaptive_q_start if config.adaptive_process_noise else config.q_accel
+    return p0 + dt * dt * v0 + q * dt**3 / 3
 
 
 def started(config: FusionConfig, n_sensors: int, at: np.ndarray = A) -> FusionStep:
@@ -145,7 +148,12 @@ def follow(config: FusionConfig, n_moving: int = 12) -> tuple[list[float], float
 
 def test_fast_motion_seen_by_four_of_five_is_followed_without_lag():
     lags, stuck_over_mover = follow(DEFAULT)
-    paper_lags, _ = follow(dataclasses.replace(DEFAULT, consensus_scoring=False))
+    # the rule alone: without consensus scoring, and without the rules that would bring the
+    # lost joint back (track recovery, tested below) or follow it faster (adaptive q)
+    without = dataclasses.replace(
+        DEFAULT, consensus_scoring=False, track_recovery=False, adaptive_process_noise=False
+    )
+    paper_lags, _ = follow(without)
     assert max(lags) < 0.05  # never more than one frame's travel (6.7 cm) behind
     assert lags[-1] < 0.01  # within 1 cm of the four after 12 frames (0.4 s)
     assert stuck_over_mover > 1000
@@ -183,7 +191,10 @@ def test_entries_that_are_no_observation_never_enter():
 
 
 def test_frames_without_observations_only_predict():
-    step = FusionStep(DEFAULT, 2, 1)
+    """Without skeleton-aware coasting (and a fixed q), an unobserved joint is the plain
+    constant-velocity prediction."""
+    config = dataclasses.replace(DEFAULT, skeleton_coasting=False, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 1)
     for frame in range(4):
         z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
         before = step.step(make_group(frame * FRAME_NS, z))
@@ -292,3 +303,115 @@ def test_a_group_of_the_wrong_shape_is_refused():
 
 def test_a_block_result_has_every_step_result_field_by_name():
     assert BlockResult._fields == tuple(f.name for f in dataclasses.fields(StepResult))
+
+
+def test_coasting_decays_the_velocity_and_drops_the_joint_past_the_horizon():
+    """Hand-computed coasting: after the plain prediction over dt the velocity, pv and vv are
+    multiplied by f = exp(-dt / 0.1), f and f^2; past coast_horizon_s (0.3 s) without an
+    observation the estimate is NaN, and it is not predicted."""
+    config = dataclasses.replace(DEFAULT, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 1)
+    for frame in range(4):
+        z = np.repeat((A + 0.05 * frame * X)[None, None, :], 2, axis=0)
+        before = step.step(make_group(frame * FRAME_NS, z))
+    (_, pv), (_, vv) = step.covariances()[0]
+    dt, q = 2 * DT, config.q_accel
+    result = step.step(make_group(5 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    f = np.exp(-dt / config.coast_velocity_time_s)
+    assert result.predicted[0] and not result.reinitialised[0]
+    np.testing.assert_allclose(result.position[0], before.position[0] + dt * before.velocity[0])
+    np.testing.assert_allclose(result.velocity[0], f * before.velocity[0], rtol=1e-12)
+    expected_pv = f * (pv + dt * vv + q * dt * dt / 2)
+    assert result.position_velocity_covariance[0] == pytest.approx(expected_pv, rel=1e-12)
+    assert result.velocity_variance[0] == pytest.approx(f * f * (vv + q * dt), rel=1e-12)
+    # the next prediction starts from the decayed velocity
+    later = step.step(make_group(6 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    np.testing.assert_allclose(
+        later.position[0], result.position[0] + DT * result.velocity[0], rtol=1e-12
+    )
+    # last seen at frame 3 (0.1 s): frames 4-12 are within 0.3 s, frame 13 (0.333 s) is not
+    for frame in range(7, 13):
+        assert step.step(make_group(frame * FRAME_NS, np.full((2, 1, 3), np.nan))).predicted[0]
+    gone = step.step(make_group(13 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    assert not gone.predicted[0] and np.isnan(gone.position[0]).all()
+    assert np.isnan(gone.position_variance[0])
+
+
+def test_coasting_keeps_a_joint_at_its_bone_length_from_the_parent():
+    """A parent (joint 0) and child (joint 1) 0.3 m apart fused for 10 frames learn the bone
+    (0.3 m exactly: every length equals the first); the child then drops out and moves
+    away in its prediction, and is put back at 0.3 m from the parent along its direction."""
+    geometry = SensorGeometry(
+        np.zeros((0, 2), np.int64), np.array([2, 3, 4, 5]), np.zeros((2, 3)),
+        np.tile([0.0, 0.0, 1.0], (2, 1)), np.array([[0, 1]]),
+    )  # fmt: skip
+    config = dataclasses.replace(DEFAULT, adaptive_process_noise=False)
+    step = FusionStep(config, 2, 6, geometry)
+    body = np.stack([A, A + 0.3 * X, A + Y, A + 2 * Y, A + 3 * Y, A + 4 * Y])
+    for frame in range(10):
+        moving = body + 0.04 * frame * Y  # the whole body rises at 1.2 m/s
+        result = step.step(make_group(frame * FRAME_NS, np.repeat(moving[None], 2, axis=0)))
+    assert result.bone_length[1] == pytest.approx(0.3, rel=1e-12)
+    assert np.isnan(result.bone_length[0])  # the root has no bone
+    z = np.repeat((body + 0.04 * 10 * Y)[None], 2, axis=0)
+    z[:, 1] = np.nan
+    result = step.step(make_group(10 * FRAME_NS, z))
+    assert result.predicted[1]
+    offset = result.position[1] - result.position[0]
+    assert np.linalg.norm(offset) == pytest.approx(0.3, rel=1e-12)
+
+
+def test_track_recovery_restarts_a_joint_its_sensors_agree_is_elsewhere():
+    """The position model (paper's) with track recovery: three sensors see a joint at A, then
+    all at A + 1 m. Every observation is then beyond recovery_d2 of the prediction and the
+    three agree, so the count runs 1, 2, 3 over frames 5-7 and the joint restarts at frame 7
+    at exactly their mean; before, the floored likelihoods barely move it (paper's lost
+    track). Without the switch it is still lost at frame 7."""
+    config = dataclasses.replace(PAPER, track_recovery=True)
+    for recovery, cfg in ((True, config), (False, PAPER)):
+        step = FusionStep(cfg, 3, 1)
+        for frame in range(8):
+            at = A if frame < 5 else A + X
+            result = step.step(make_group(frame * FRAME_NS, np.repeat(at[None, None], 3, axis=0)))
+            if frame == 6:
+                assert np.linalg.norm(result.position[0] - A) < 0.01
+                assert (result.d2[:, 0] > cfg.recovery_d2).all() and not result.recovered[0]
+        assert result.recovered[0] == recovery and result.reinitialised[0] == recovery
+        if recovery:
+            np.testing.assert_allclose(result.position[0], A + X, rtol=1e-15, atol=1e-15)
+            assert np.isnan(result.innovation[0]).all()
+            assert result.position_variance[0] == cfg.initial_position_variance
+        else:
+            assert np.linalg.norm(result.position[0] - A) < 0.01
+
+
+def test_track_recovery_needs_the_sensors_to_agree():
+    """Two sensors jump 1 m apart in opposite directions: both disagree with the prediction,
+    but not with each other's, so no restart."""
+    step = FusionStep(dataclasses.replace(PAPER, track_recovery=True), 2, 1)
+    for frame in range(8):
+        z = np.array([[A], [A]]) if frame < 5 else np.array([[A + X], [A - X]])
+        result = step.step(make_group(frame * FRAME_NS, z))
+        assert not result.recovered[0]
+
+
+def test_adaptive_process_noise_by_hand():
+    """One frame of the NIS rule worked out: a joint started at A by two tracked sensors,
+    then both see it 5 cm along x. NIS = y^2 / (3 (P- + r0 / 2)), nis = 0.7 + 0.3 NIS,
+    q = clip(q0 clip(nis / 0.1, 1/2, 2), 10, 2000) with q0 = adaptive_q_start."""
+    step = started(DEFAULT, 2)
+    result = step.step(make_group(FRAME_NS, np.repeat((A + 0.05 * X)[None, None], 2, axis=0)))
+    prior = cv_prior(DEFAULT)
+    y = result.innovation[0]
+    np.testing.assert_allclose(y, 0.05 * X, atol=1e-15)  # the first frame: at rest, at A
+    nis = 0.05**2 / (3 * (prior + DEFAULT.r0 / 2))
+    smoothed = 0.7 * 1.0 + 0.3 * nis
+    factor = min(max(smoothed / 0.1, 0.5), 2.0)
+    expected = min(max(DEFAULT.adaptive_q_start * factor, 10.0), 2000.0)
+    assert result.process_noise[0] == pytest.approx(expected, rel=1e-12)
+    # the next prediction uses it: P- = pp + 2 dt pv + dt^2 vv + q dt^3 / 3
+    (pp, pv), (_, vv) = step.covariances()[0]
+    after = step.step(make_group(2 * FRAME_NS, np.full((2, 1, 3), np.nan)))
+    del after  # unobserved: coasting decays v but leaves pp as predicted
+    expected_pp = pp + 2 * DT * pv + DT * DT * vv + expected * DT**3 / 3
+    assert step.state.pp[0] == pytest.approx(expected_pp, rel=1e-12)
