@@ -59,6 +59,7 @@ start = time.perf_counter()
 summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
                          truth=mocap_truth(session))
 record_s = time.perf_counter() - start
+peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
 # the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
 # the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
 # first, sent to a new file)
@@ -83,7 +84,7 @@ del chunks
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
                   "read_only_s": read_s, "send_only_s": send_s,
                   "bytes": summary.bytes, "sizes": summary.sizes,
-                  "peak_rss_mb": status("VmHWM") / 1024, "peak_anon_mb": anon[0] / 1024}}))
+                  "peak_rss_mb": peak_rss / 1024, "peak_anon_mb": peak_anon / 1024}}))
 """
 
 
