@@ -30,6 +30,14 @@ ENV = {**os.environ, "RERUN_ANALYTICS": "false", "PYTHONPATH": str(ROOT)}
 """Child processes run this tree's kinlog (the editable install may point elsewhere)."""
 
 
+
+def interruptible() -> None:
+    """In a child about to start: Ctrl-C (SIGINT) back to its default. A shell without job
+    control starts background jobs with SIGINT ignored, and children inherit that, so a test
+    run from such a job (a CI script, ``cmd &``) could not stop its servers with SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def kinlog(*args: str, timeout: float = 120, env: dict[str, str] | None = None):
     """Run ``python -m kinlog.cli ARGS`` of this tree to completion, with a bound."""
     return subprocess.run(
@@ -111,6 +119,8 @@ def test_serve_reaches_a_late_client(session_dir: Path, tmp_path: Path) -> None:
     port = _free_port()
     env = ENV
     server = subprocess.Popen(
+        preexec_fn=interruptible,
+        args=
         [
             sys.executable,
             "-m",
@@ -134,6 +144,8 @@ def test_serve_reaches_a_late_client(session_dir: Path, tmp_path: Path) -> None:
         assert "serving on" in line, line
         saved = tmp_path / "client.rrd"
         client = subprocess.Popen(
+        preexec_fn=interruptible,
+        args=
             [
                 "rerun",
                 "--save",
@@ -178,6 +190,8 @@ def test_connect_streams_to_a_running_viewer_server(session_dir: Path, tmp_path:
     env = ENV
     saved = tmp_path / "received.rrd"
     server = subprocess.Popen(
+        preexec_fn=interruptible,
+        args=
         ["rerun", "--save", str(saved), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -250,6 +264,8 @@ def test_view_web_serves_the_web_viewer_on_loopback(session_dir: Path, tmp_path:
     record_session(open_session(session_dir), out, RecordOptions(diagnostics=False))
     web, grpc = _free_port(), _free_port()
     viewer = subprocess.Popen(
+        preexec_fn=interruptible,
+        args=
         [sys.executable, "-m", "kinlog.cli", "view", str(out), "--web",
          "--web-port", str(web), "--port", str(grpc)],
         stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT,
