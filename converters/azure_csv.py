@@ -122,7 +122,7 @@ class _AzureRows(RowTextReader):
         timestamp that is no integer in range) the line-by-line path takes over from that
         block's first row, so errors name the same line as before."""
         skip = 0
-        if self._ends_with_newline():
+        if self.ends_with_newline():
             for values, numbers in self._fast_blocks():
                 self.report.records += len(numbers)
                 self.line_no = numbers[-1]
@@ -146,27 +146,15 @@ class _AzureRows(RowTextReader):
         self.report.records = 0  # recounted, skipped rows included
         for lines, numbers in self.line_chunks():
             if skip:
-                drop = min(skip, len(lines))
-                del lines[:drop], numbers[:drop]
-                skip -= drop
+                skip = self.skip_rows(lines, numbers, skip)
             self.drop_partial(lines, numbers)
             if not lines:
                 continue
             values = parse_numbers(self, lines, numbers.__getitem__, self.n_fields, self.sep)
             yield self._split(values, numbers)
 
-    _fast_complete = False  # the fast path read the whole file
-    _fast_pos = 0
 
-    def position(self) -> int:
-        """Bytes read so far, by whichever path is reading."""
-        return max(super().position(), self._fast_pos)
 
-    def _ends_with_newline(self) -> bool:
-        size = self.path.stat().st_size
-        with open(self.path, "rb") as fh:
-            fh.seek(max(size - 1, 0))
-            return fh.read(1) == b"\n"
 
     def _fast_blocks(self) -> Iterator[tuple[np.ndarray, list[int]]]:
         """(rows, fields) float64 blocks with their line numbers; stops at the first block

@@ -312,9 +312,26 @@ class TextReader(FileReader):
         self.line_no += len(block)
         return block
 
+    _fast_complete = False
+    """Set by a reader's block-parsing fast path when it converted the whole file."""
+    _fast_pos = 0
+    """Bytes a reader's fast path (which reads the file on its own handle) has read."""
+
     def position(self) -> int:
-        """Bytes read from the file so far; ahead of the parser by at most one buffer."""
-        return self._file.buffer.tell() if isinstance(self._file, io.TextIOWrapper) else 0
+        """Bytes read from the file so far, by whichever path is reading (the line path's
+        file, ahead of the parser by at most one buffer, or a fast path's own handle)."""
+        own = self._file.buffer.tell() if isinstance(self._file, io.TextIOWrapper) else 0
+        return max(own, self._fast_pos)
+
+    def ends_with_newline(self) -> bool:
+        """Whether the file's last byte ends a line (an empty file counts as ended): a fast
+        path parses only files whose last row is whole, the line path reports the rest."""
+        size = self.path.stat().st_size
+        if size == 0:
+            return True
+        with open(self.path, "rb") as fh:
+            fh.seek(size - 1)
+            return fh.read(1) == b"\n"
 
     def readline(self) -> str | None:
         """The next line without its newline, or None at end of file; counts lines."""
@@ -425,6 +442,14 @@ class RowTextReader(TextReader):
         self._last_timestamp: int | None = None
         self._frame = -1
         self.partial_row: int | None = None
+
+    @staticmethod
+    def skip_rows(lines: list[str], numbers: list[int], skip: int) -> int:
+        """Drop up to ``skip`` leading rows of a chunk (rows a fast path already converted)
+        in place; returns how many are still to skip in later chunks."""
+        drop = min(skip, len(lines))
+        del lines[:drop], numbers[:drop]
+        return skip - drop
 
     def drop_partial(self, lines: list[str], numbers: list[int], missing: int = 1,
                      announced: int | None = None) -> None:  # fmt: skip

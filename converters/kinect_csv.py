@@ -64,7 +64,7 @@ class KinectCsvReader(RowTextReader):
         a NaN, a bad state, a file not ending in a newline), the line-by-line path takes
         over from the first row of the block, so errors name the same line as before."""
         done = 0
-        if self._ends_with_newline():
+        if self.ends_with_newline():
             for values in self._arrow_blocks():
                 if not self._clean(values):
                     break
@@ -79,15 +79,7 @@ class KinectCsvReader(RowTextReader):
                     return
         yield from self._line_batches(skip=done)
 
-    _fast_complete = False  # pyarrow read the whole file
 
-    def _ends_with_newline(self) -> bool:
-        size = self.path.stat().st_size
-        if size == 0:
-            return True
-        with open(self.path, "rb") as fh:
-            fh.seek(size - 1)
-            return fh.read(1) == b"\n"
 
     def _arrow_blocks(self) -> Iterator[np.ndarray]:
         """(rows, 101) float64 blocks, pyarrow's CSV parser on a few MB of whole lines at a
@@ -124,11 +116,7 @@ class KinectCsvReader(RowTextReader):
                     self._fast_complete = True
                     return
 
-    def position(self) -> int:
-        """Bytes read so far, by whichever path is reading."""
-        return max(super().position(), self._fast_pos)
 
-    _fast_pos = 0
 
     def _clean(self, values: np.ndarray) -> bool:
         """True when the block needs no error: finite values, integral timestamps in
@@ -152,9 +140,7 @@ class KinectCsvReader(RowTextReader):
             strip=",", complete=lambda raw: raw.rstrip().endswith(",")
         ):
             if skip:
-                drop = min(skip, len(lines))
-                del lines[:drop], numbers[:drop]
-                skip -= drop
+                skip = self.skip_rows(lines, numbers, skip)
             self.drop_partial(lines, numbers)
             if not lines:
                 continue

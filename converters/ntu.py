@@ -115,7 +115,7 @@ class NtuReader(TextReader):
         same code, naming the same line, as before."""
         frame, line = 0, 2
         text_line = self.line_no  # where the text file stands (the fast path reads its own)
-        if self._ends_with_newline():
+        if self.ends_with_newline():
             frame, line = yield from self._fast_batches()
             if self._fast_complete:
                 return
@@ -125,18 +125,8 @@ class NtuReader(TextReader):
                 break
         yield from self._line_batches(frame)
 
-    _fast_complete = False  # the fast path read the whole file
-    _fast_pos = 0  # bytes the fast path has read
 
-    def position(self) -> int:
-        """Bytes read so far, by whichever path is reading."""
-        return max(super().position(), self._fast_pos)
 
-    def _ends_with_newline(self) -> bool:
-        size = self.path.stat().st_size
-        with open(self.path, "rb") as fh:
-            fh.seek(max(size - 1, 0))
-            return fh.read(1) == b"\n"
 
     def _fast_batches(self) -> Generator[pa.RecordBatch, None, tuple[int, int]]:
         """Batches from pyarrow-parsed blocks of whole frames; returns (frame, line) where

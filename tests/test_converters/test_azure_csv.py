@@ -126,8 +126,8 @@ def test_pyarrow_fast_path_equals_the_line_path(
         fast = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
         assert reader._fast_complete
         fast_report = reader.report.to_dict()
-    monkeypatch.setattr(AzureCsvReader, "_ends_with_newline", lambda self: False)
-    monkeypatch.setattr("converters.azure_csv._OrientationRows._ends_with_newline",
+    monkeypatch.setattr(AzureCsvReader, "ends_with_newline", lambda self: False)
+    monkeypatch.setattr("converters.azure_csv._OrientationRows.ends_with_newline",
                         lambda self: False)  # fmt: skip
     with AzureCsvReader(pos, orientations=ori, batch_rows=50) as reader:
         slow = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)

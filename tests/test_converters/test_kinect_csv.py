@@ -87,7 +87,7 @@ def test_pyarrow_fast_path_equals_the_line_path(
         fast = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
         assert reader._fast_complete
         fast_report = reader.report.to_dict()
-    monkeypatch.setattr(KinectCsvReader, "_ends_with_newline", lambda self: False)
+    monkeypatch.setattr(KinectCsvReader, "ends_with_newline", lambda self: False)
     with KinectCsvReader(path, batch_rows=100) as reader:
         slow = pa.Table.from_batches(list(reader.batches()), schema=reader.schema)
         assert not reader._fast_complete
