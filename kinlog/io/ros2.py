@@ -33,13 +33,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.interfaces import Nodetype
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from converters.errors import ConversionError
 from converters.kinlog_mcap import SCENE_FRAME, quaternion_xyzw
+from converters.rosbag.compose import compose_message as message
 from converters.skeletons import AZURE_KINECT, AZURE_TO_KINECT_V2, KINECT_V2
 from fusion import FusionConfig
 from kinlog.errors import KinlogError
@@ -60,7 +60,6 @@ AZURE_ID_STRIDE = 100
 _SPHERE, _ADD = 2, 0
 _SPHERE_M = 0.05
 _LIFETIME_NS = 200_000_000
-_NUMPY = {"byte": "uint8", "char": "uint8", "bool": "bool"}
 
 
 def k4abt_indices(joints: tuple[str, ...]) -> np.ndarray:
@@ -73,25 +72,6 @@ def k4abt_indices(joints: tuple[str, ...]) -> np.ndarray:
     raise KinlogError("the ROS 2 export needs a kinect_v2 or azure_kinect fused skeleton")
 
 
-def message(store: Typestore, typename: str, **values: Any) -> Any:
-    """A message of ``typename`` with ``values``; every other field zero, empty or default."""
-    fields = store.fielddefs[typename][1]
-    return store.types[typename](**{
-        name: values[name] if name in values else _default(store, desc) for name, desc in fields
-    })  # fmt: skip
-
-
-def _default(store: Typestore, desc: tuple[Any, Any]) -> Any:
-    kind, detail = desc
-    if kind == Nodetype.NAME:
-        return message(store, detail)
-    if kind == Nodetype.BASE:
-        return {"string": "", "bool": False}.get(detail[0], 0)
-    (sub_kind, sub), length = detail
-    n = length if kind == Nodetype.ARRAY else 0
-    if sub_kind == Nodetype.BASE and sub[0] != "string":
-        return np.zeros(n, dtype=_NUMPY.get(sub[0], sub[0]))
-    return [_default(store, (sub_kind, sub)) for _ in range(n)]
 
 
 def _stamp(store: Typestore, t_ns: int) -> Any:

@@ -19,13 +19,13 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-from rosbags.interfaces import Nodetype
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from converters.rosbag.compose import compose_message as ros_message
 from converters.skeletons import AZURE_KINECT, KINECT_V2, joint_map
 from kinlog.io.interchange import write_c3d as write_c3d
 
@@ -321,7 +321,6 @@ OPENNI_FRAME = "openni_depth_frame"
 _TO_ROS_AXES = [2, 0, 1]  # Kinect v2 (x left, y up, z forward) -> ROS (x forward, y left, z up)
 _TF = "tf2_msgs/msg/TFMessage"
 _MARKERS = "visualization_msgs/msg/MarkerArray"
-_NUMPY_DTYPES = {"byte": "uint8", "char": "uint8", "bool": "bool"}
 
 
 def _ros_store(ros: int) -> Typestore:
@@ -333,53 +332,31 @@ def _ros_store(ros: int) -> Typestore:
     return store
 
 
-def _ros_message(store: Typestore, typename: str, **values: Any) -> Any:
-    """A message of ``typename`` with ``values``; every other field zero, empty or default."""
-    fields = store.fielddefs[typename][1]
-    return store.types[typename](
-        **{
-            name: values[name] if name in values else _ros_default(store, desc)
-            for name, desc in fields
-        }
-    )
-
-
-def _ros_default(store: Typestore, desc: tuple[Any, Any]) -> Any:
-    kind, detail = desc
-    if kind == Nodetype.NAME:
-        return _ros_message(store, detail)
-    if kind == Nodetype.BASE:
-        return {"string": "", "bool": False}.get(detail[0], 0)
-    (sub_kind, sub), length = detail
-    n = length if kind == Nodetype.ARRAY else 0
-    if sub_kind == Nodetype.BASE and sub[0] != "string":
-        return np.zeros(n, dtype=_NUMPY_DTYPES.get(sub[0], sub[0]))
-    return [_ros_default(store, (sub_kind, sub)) for _ in range(n)]
 
 
 def _ros_header(store: Typestore, t_ns: int, frame_id: str) -> Any:
     sec, nanosec = divmod(t_ns, 1_000_000_000)
-    stamp = _ros_message(store, "builtin_interfaces/msg/Time", sec=sec, nanosec=nanosec)
-    return _ros_message(store, "std_msgs/msg/Header", stamp=stamp, frame_id=frame_id)
+    stamp = ros_message(store, "builtin_interfaces/msg/Time", sec=sec, nanosec=nanosec)
+    return ros_message(store, "std_msgs/msg/Header", stamp=stamp, frame_id=frame_id)
 
 
 def _ros_pose(store: Typestore, xyz: np.ndarray, xyzw: Sequence[float] = (0, 0, 0, 1)) -> Any:
     x, y, z = (float(v) for v in xyz)
     qx, qy, qz, qw = (float(v) for v in xyzw)
-    return _ros_message(
+    return ros_message(
         store,
         "geometry_msgs/msg/Pose",
-        position=_ros_message(store, "geometry_msgs/msg/Point", x=x, y=y, z=z),
-        orientation=_ros_message(store, "geometry_msgs/msg/Quaternion", x=qx, y=qy, z=qz, w=qw),
+        position=ros_message(store, "geometry_msgs/msg/Point", x=x, y=y, z=z),
+        orientation=ros_message(store, "geometry_msgs/msg/Quaternion", x=qx, y=qy, z=qz, w=qw),
     )
 
 
 def _tf_message(store: Typestore, t_ns: int, parent: str, child: str, pose: Any) -> Any:
-    transform = _ros_message(
+    transform = ros_message(
         store,
         "geometry_msgs/msg/Transform",
         rotation=pose.orientation,
-        translation=_ros_message(
+        translation=ros_message(
             store,
             "geometry_msgs/msg/Vector3",
             x=pose.position.x,
@@ -387,14 +364,14 @@ def _tf_message(store: Typestore, t_ns: int, parent: str, child: str, pose: Any)
             z=pose.position.z,
         ),
     )
-    stamped = _ros_message(
+    stamped = ros_message(
         store,
         "geometry_msgs/msg/TransformStamped",
         transform=transform,
         header=_ros_header(store, t_ns, parent),
         child_frame_id=child,
     )
-    return _ros_message(store, _TF, transforms=[stamped])
+    return ros_message(store, _TF, transforms=[stamped])
 
 
 def _openni_messages(
@@ -434,7 +411,7 @@ def _azure_marker_messages(
 ) -> Iterator[tuple[str, str, int, Any]]:
     """The Azure Kinect ROS driver: a MarkerArray per frame, one SPHERE per k4abt joint with
     id = body id * 100 + joint index, in metres in ``depth_camera_link``, bodies from 1."""
-    template = _ros_message(store, "visualization_msgs/msg/Marker", type=2, action=0)
+    template = ros_message(store, "visualization_msgs/msg/Marker", type=2, action=0)
     source_of = _azure_sources()
     for k in range(motion.n_frames):
         t_ns = start_ns + round(k * 1e9 / motion.rate_hz)
@@ -446,7 +423,7 @@ def _azure_marker_messages(
             for b in np.flatnonzero(motion.present[k])
             for j, xyz in enumerate(motion.positions[k, b][source_of] * _TO_AZURE_MM / 1e3)
         ]
-        yield "/body_tracking_data", _MARKERS, t_ns, _ros_message(store, _MARKERS, markers=markers)
+        yield "/body_tracking_data", _MARKERS, t_ns, ros_message(store, _MARKERS, markers=markers)
 
 
 def write_ros_bag(
