@@ -20,6 +20,7 @@ from typing import IO, Protocol, Self, TypedDict, Unpack
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from converters.bounds import POSITION_EXTENT_M, check_rate, validate_batch
 from converters.errors import ConversionError
@@ -352,22 +353,54 @@ def parse_numbers(
 ) -> np.ndarray:
     """Parse ``lines`` of ``n_fields`` numbers each into a float64 ``(len(lines), n_fields)``.
 
-    The fast path hands all lines to numpy's C parser at once; only when that fails or the
-    count is off does it walk line by line to name the first bad line and field
-    (``line_of(i)`` is the file line number of ``lines[i]``).
+    ``sep`` " " means any run of blanks and tabs (BVH writers use both), anything else one
+    separator character (spaces around it allowed). Arrow splits the lines and parses the
+    cells in C++ (:func:`number_cells`), about 3x numpy's text parser here; only when a line
+    has another field count or a cell is not a finite number does it walk line by line to
+    name the first bad line and field (``line_of(i)`` is the file line number of
+    ``lines[i]``).
     """
-    text = " ".join(lines)
-    if sep != " ":
-        text = text.replace(sep, " ")
-    try:
-        values = np.fromstring(text, dtype=np.float64, sep=" ")
-    except ValueError:
-        values = None
-    if values is not None and values.size == n_fields * len(lines):
-        values = values.reshape(len(lines), n_fields)
-        if np.isfinite(values).all():
-            return values
+    values = number_rows(lines, n_fields, sep)
+    if values is not None and np.isfinite(values).all():
+        return values
     raise _first_bad_line(reader, lines, line_of, n_fields, sep)
+
+
+def split_cells(lines: list[str], sep: str) -> pa.ListArray:
+    """Every line's cells as an Arrow list array (split in C++): ``sep`` " " splits at runs
+    of ASCII whitespace and ignores it at either end; another ``sep`` splits at each one."""
+    text = pa.array(lines, pa.string())
+    if sep == " ":
+        return pc.ascii_split_whitespace(pc.ascii_trim_whitespace(text))
+    return pc.split_pattern(text, sep)
+
+
+def number_cells(cells: pa.Array, empty_nan: bool = False) -> np.ndarray | None:
+    """Arrow string cells as float64 (Arrow's cast: correctly rounded, so the same doubles
+    as ``float`` and numpy give), or None when a cell is not a number. A cell with blanks
+    around its number is read without them; with ``empty_nan`` an empty cell is NaN (an
+    occluded value in a Motive export), else it is not a number."""
+    if empty_nan:
+        cells = pc.if_else(pc.equal(cells, ""), pa.scalar(None, pa.string()), cells)
+    try:
+        values = pc.cast(cells, pa.float64())
+    except pa.ArrowInvalid:
+        try:
+            values = pc.cast(pc.ascii_trim_whitespace(cells), pa.float64())
+        except pa.ArrowInvalid:
+            return None
+    return np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64)
+
+
+def number_rows(lines: list[str], n_fields: int, sep: str) -> np.ndarray | None:
+    """``lines`` as a float64 ``(len(lines), n_fields)`` when every line has ``n_fields``
+    cells (see :func:`split_cells`) and each is a number; else None."""
+    cells = split_cells(lines, sep)
+    counts = pc.list_value_length(cells).to_numpy(zero_copy_only=False)
+    if not (counts == n_fields).all():
+        return None
+    values = number_cells(pc.list_flatten(cells))
+    return None if values is None else values.reshape(len(lines), n_fields)
 
 
 def _first_bad_line(

@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from converters.base import RowTextReader, describe_file
+from converters.base import RowTextReader, describe_file, number_cells, split_cells
 from converters.bounds import TIMESTAMP_LIMIT_NS, float_ns
 from converters.schema import (
     NOT_TRACKED,
@@ -185,26 +186,25 @@ class MotiveCsvReader(RowTextReader):
     def _values(self, lines: list[str], numbers: list[int]) -> np.ndarray:
         """The chunk as floats, NaN for empty cells; short rows padded (trailing empties).
 
-        Each row gets one extra ``nan`` cell so that rows joined by commas cannot merge two
-        empty cells across a row boundary; every empty cell becomes ``nan`` (two passes:
-        ``,,,`` overlaps) and numpy's C parser reads the lot; the extra column is dropped."""
-        padded = []
-        for line, number in zip(lines, numbers, strict=True):
-            missing = self.n_fields - 1 - line.count(",")
-            if missing < 0:
-                raise self.error(
-                    f"expected {self.n_fields} fields, found {line.count(',') + 1}", number
-                )
-            padded.append(line + "," * missing + ",nan")
-        text = ",".join(padded).replace(",,", ",nan,").replace(",,", ",nan,")
-        text = text.replace(",", " ")
-        try:
-            values = np.fromstring(text, dtype=np.float64, sep=" ")
-        except ValueError:
-            values = np.empty(0)
-        if values.size != (self.n_fields + 1) * len(lines):
+        Arrow splits the rows at the commas and parses the cells in C++
+        (:func:`~converters.base.number_cells`, empty cells NaN); a row with more cells
+        than the header, or a cell that is not a number, is named by line."""
+        cells = split_cells(lines, ",")
+        counts = pc.list_value_length(cells).to_numpy(zero_copy_only=False)
+        over = np.flatnonzero(counts > self.n_fields)
+        if over.size:
+            raise self.error(f"expected {self.n_fields} fields, found {counts[over[0]]}",
+                             numbers[over[0]])  # fmt: skip
+        flat = number_cells(pc.list_flatten(cells), empty_nan=True)
+        if flat is None:
             raise self._bad_cell(lines, numbers)
-        return values.reshape(len(lines), self.n_fields + 1)[:, : self.n_fields]
+        if (counts == self.n_fields).all():
+            return flat.reshape(len(lines), self.n_fields)
+        values = np.full((len(lines), self.n_fields), np.nan)
+        rows = np.repeat(np.arange(len(lines)), counts)
+        starts = np.cumsum(counts) - counts
+        values[rows, np.arange(len(flat)) - np.repeat(starts, counts)] = flat
+        return values
 
     def _bad_cell(self, lines: list[str], numbers: list[int]) -> Exception:
         for line, number in zip(lines, numbers, strict=True):

@@ -5,9 +5,11 @@ body an info line of 10 fields, a joint count (25) and 25 joint lines of 12 fiel
 metres, depth and colour pixel coordinates, orientation w x y z, tracking state). The file has
 no clock: frames are 30 Hz, so the device time of frame k is k / 30 s.
 
-The body id is a 64-bit tracking id that exceeds float64's exact range, so info lines are
-parsed as integers field by field; the joint lines, 96 % of the file, go through numpy's C
-parser a batch at a time.
+The body id is a 64-bit tracking id that exceeds float64's exact range, so it is parsed as
+an integer. Numbers are parsed by Arrow's string kernels, 4 MB of whole frames at a time; the
+line-by-line path (which names the line of an error) takes over at the first block that is not
+clean, and parses its joint lines, 96 % of the file, with Arrow too
+(:func:`converters.base.parse_numbers`).
 """
 
 from __future__ import annotations

@@ -319,6 +319,8 @@ def test_batches_are_chunks_of_the_same_stream(tmp_path: Path) -> None:
         (lambda t: t.replace("0 1 0 40 50 60\n", ""), "file ends after 1 of the 2 frames", 19),
         (lambda t: t.replace("0 1 0 40 50 60", "0 1 0 40 50"), "expected 6 fields, found 5", 19),
         (lambda t: t.replace("0 1 0 40 50 60", "0 1 0 40 x 60"), "field 5 is not a finite", 19),
+        (lambda t: t.replace("10 20 30\n0 1 0", "10 20\n30 0 1 0"), "expected 6 fields, found 5",
+         18),
         (lambda t: t + "1 2 3 4 5 6\n", "data after the last of the 2 frames", 20),
         (lambda t: t.replace("Xrotation", "Wrotation"), "unknown channel name 'Wrotation'", 5),
         (lambda t: t.replace("  JOINT Chest\n  {", "  JOINT Chest\n"),

@@ -63,6 +63,7 @@ def test_two_bodies_at_one_instant_get_two_ids(tmp_path: Path) -> None:
     ("text", "line", "words"),
     [
         ("123,1,2,3,2,\n", 1, "expected 101 fields"),
+        ("123" + ",0.1,0.2,0.3,2" * 24 + ",0.1 0.2,0.3,2,\n", 1, "expected 101 fields, found 100"),
         ("x" + ",0.1,0.2,0.3,2" * 25 + ",\n", 1, "field 1"),
         ("1.5" + ",0.1,0.2,0.3,2" * 25 + ",\n", 1, "not an integer"),
         ("100" + ",0.1,0.2,0.3,2" * 25 + ",\n\n" + "200" + ",0.1,0.2,0.3,9" * 25 + ",\n", 3,
