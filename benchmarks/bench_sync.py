@@ -148,28 +148,45 @@ def _label_untracked(sensors: list[SensorRows], labels: list[np.ndarray]) -> Non
                 label[missing & (sensor.body == body)] = np.bincount(known).argmax()
 
 
-def measure(fn, rows: list[SensorRows]) -> dict[str, float]:
-    """Seconds, grid frames/s and tracemalloc peak (MB) of one association call."""
+def steady_rows(minutes: float, seed: int = 0) -> list[SensorRows]:
+    """The same walker and sensors, each keeping one body id throughout (the common case:
+    one track a sensor as long as the session)."""
+    return [SensorRows(r.name, r.frame, np.full(len(r.frame), s), r.torso)
+            for s, r in enumerate(synthetic_rows(minutes, seed))]  # fmt: skip
+
+
+def measure(fn, rows: list[SensorRows], memory: bool = True) -> dict[str, float]:
+    """Seconds and grid frames/s of one association call, and (``memory``) tracemalloc's
+    peak (MB) in a second call: tracemalloc slows what it watches, so it does not run
+    during the timed call."""
     frames = int(max(r.frame.max() for r in rows)) + 1
-    tracemalloc.start()
     start = time.perf_counter()
     result = fn(rows, 1 / 30)
     elapsed = time.perf_counter() - start
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
     main = result.observations[result.main]
-    return {"seconds": round(elapsed, 3), "frames_per_s": round(frames / elapsed),
-            "peak_mb": round(peak / 2**20, 1), "bodies": len(result.observations),
-            "main_share": round(main / sum(result.observations.values()), 4)}  # fmt: skip
+    out = {"seconds": round(elapsed, 3), "frames_per_s": round(frames / elapsed),
+           "bodies": len(result.observations),
+           "main_share": round(main / sum(result.observations.values()), 4)}  # fmt: skip
+    if memory:
+        tracemalloc.start()
+        fn(rows, 1 / 30)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        labels = sum(len(r.frame) for r in rows) * 4  # int32 labels, what must grow
+        out |= {"peak_mb": round(peak / 2**20, 2), "labels_mb": round(labels / 2**20, 2)}
+    return out
 
 
-def part1(minutes: list[float], legacy_limit: float) -> dict[str, object]:
+def part1(minutes: list[float], legacy_limit: float, legacy_memory_limit: float
+          ) -> dict[str, object]:  # fmt: skip
+    associate(synthetic_rows(0.5), 1 / 30)  # numpy's first-call allocations, not counted
     out = {}
     for m in minutes:
         rows = synthetic_rows(m)
-        entry = {"rows": sum(len(r.frame) for r in rows), "new": measure(associate, rows)}
+        entry = {"rows": sum(len(r.frame) for r in rows), "new": measure(associate, rows),
+                 "one_id_per_sensor": measure(associate, steady_rows(m))}  # fmt: skip
         if m <= legacy_limit:
-            entry["legacy"] = measure(legacy_associate, rows)
+            entry["legacy"] = measure(legacy_associate, rows, m <= legacy_memory_limit)
         out[f"{m:g} min"] = entry
     return out
 
@@ -215,23 +232,26 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, nargs="+", default=[1, 10, 60])
     parser.add_argument("--legacy-limit", type=float, default=60,
                         help="run the old loop only up to this many minutes")  # fmt: skip
+    parser.add_argument("--legacy-memory-limit", type=float, default=10,
+                        help="measure the old loop's memory up to this many minutes")  # fmt: skip
     parser.add_argument("--session-minutes", type=float, default=10)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    doc = {"association": part1(args.minutes, args.legacy_limit)}
+    doc = {"association": part1(args.minutes, args.legacy_limit, args.legacy_memory_limit)}
     if args.session_minutes > 0:
         doc["cache"] = part2(args.session_minutes)
     if args.json:
         print(json.dumps(doc, indent=2))
         return
     for name, entry in doc["association"].items():
-        new, old = entry["new"], entry.get("legacy")
+        new, old, one = entry["new"], entry.get("legacy"), entry["one_id_per_sensor"]
         line = (f"{name}: {entry['rows']} rows; tracks {new['seconds']} s "
-                f"({new['frames_per_s']} frames/s, peak {new['peak_mb']} MB, "
-                f"main share {new['main_share']})")  # fmt: skip
+                f"({new['frames_per_s']} frames/s, peak {new['peak_mb']} MB with "
+                f"{new['labels_mb']} MB of labels, main share {new['main_share']}); one id a "
+                f"sensor {one['seconds']} s, peak {one['peak_mb']} MB")  # fmt: skip
         if old:
             line += (f"; per-frame loop {old['seconds']} s ({old['frames_per_s']} frames/s, "
-                     f"peak {old['peak_mb']} MB, {old['bodies']} bodies, main share "
+                     f"peak {old.get('peak_mb', '-')} MB, {old['bodies']} bodies, main share "
                      f"{old['main_share']}): x{old['seconds'] / new['seconds']:.0f}")  # fmt: skip
         print(line)
     if "cache" in doc:
