@@ -1,15 +1,27 @@
-"""Converter throughput (MB/s) and peak memory, against a baseline in the same process.
+"""Converter throughput (MB/s) and peak memory, against baselines in the same process.
 
 Baseline: iterating the same file's lines in Python (open, decode, split into lines), the
 floor any text converter pays; the ratio says what parsing and building Arrow adds (for the
 binary formats, C3D, ROS 1 bags and kinlog MCAP, the same byte count read as text lines: a
 reference point, not a floor). The bags are written as openni_tracker (a tf message per joint)
-and the Azure Kinect ROS driver (a MarkerArray per frame) publish. Peak
+and the Azure Kinect ROS driver (a MarkerArray per frame) publish. For the text formats whose
+numbers Arrow now parses (NTU, KinectReader CSV, Azure CSV, Motive CSV, BVH) the same file is
+also converted the way issue #19 found them: numpy's ``np.fromstring`` parser (copied below)
+and, for NTU, KinectReader and Azure CSV, the line path (``fromstring`` columns, ``speedup``
+= its time / today's). Each measurement is the best of ``--repeat`` interleaved runs. Peak
 memory of converting the large NTU dump is measured in a child process (VmHWM), next to
 a child that only imports kinlog, so the difference is what conversion holds.
 
     python benchmarks/bench_convert.py            # 200 MB NTU dump, 30 MB of each other format
     python benchmarks/bench_convert.py --json --ntu-mb 50 --other-mb 5
+
+Measured with the second line on the shared 2-core Intel Xeon (Python 3.11.7, load 3-4 from
+other jobs, so absolute MB/s are low; ratios in one run hold): convert / fromstring MB/s
+(x speedup) NTU 40.9 / 12.0 (x3.4), KinectReader CSV 47.2 / 19.5 (x2.4), Azure CSV 46.0 /
+22.7 (x2.0), Motive CSV 43.2 / 20.6 (x2.1), BVH 10.7 / 8.7 (x1.2: forward kinematics and
+quaternions, not parsing, are now half its time); ratio to the line scan NTU 0.127 (was 0.037),
+KinectReader 0.031 (0.013). Peak RSS converting the 50 MB NTU dump 225 MB, a process that
+only imports kinlog 78 MB.
 """
 
 from __future__ import annotations

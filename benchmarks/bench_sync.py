@@ -6,19 +6,24 @@ save record and evaluate on a simulated 10-minute session.
 
 Part 1 builds association rows directly (five sensors at 30 Hz, a walker losing each sensor
 about once a minute, so every sensor has many body ids and the old loop cannot take its
-one-id shortcut) and times ``associate`` and the legacy loop (copied below from commit
-0e12daf) on the same rows; peak memory is tracemalloc's peak during the call.
+one-id shortcut; and the same walker with one body id per sensor throughout) and times
+``associate`` and the legacy loop (copied below from commit 0e12daf) on the same rows; peak
+memory is tracemalloc's peak during a second call (tracemalloc slows what it watches, so it
+is off while timing), next to the int32 labels it must return.
 
 Part 2 simulates a 10-minute walk_circle session, runs ``kinlog sync`` (which writes
 ``.kinlog/association.npz``), then times ``Session.association()`` cold (cache removed) and
 warm, and ``kinlog evaluate`` / ``kinlog record`` with and without the cache.
 
-Measured on a shared 2-core machine (load ~8): tracks 68k / 25k / 36k grid frames/s on 1 /
-10 / 60 minutes (0.03 / 0.7 / 3.0 s, peak 0.8 / 7.4 / 45 MB: the rows themselves, no
-per-frame state), the per-frame loop 235 / 230 / 321 frames/s (7.7 / 78 / 336 s, peak 0.8 /
-8.1 / 49 MB): x100 and more. Association of the simulated 10-minute session costs 0.2 s cold,
-so the cache saves next to nothing any more (evaluate 68 s with, 76 s without; record 21.6 s
-with, 20.4 s without: noise on this machine).
+Measured on the shared 2-core Intel Xeon (Python 3.11.7, load about 3): tracks 276k / 399k /
+324k grid frames/s on 1 / 10 / 60 minutes (0.007 / 0.045 / 0.33 s), peak 0.2 / 0.6 / 2.6 MB
+of which 0.03 / 0.34 / 2.0 MB are the labels (before, with every track a copy of its rows:
+0.8 / 7.4 / 45 MB); one body id per sensor 0.2 / 1.9 / 3.3 MB, flat from about ten minutes
+(windows of 16,384 frames, medians of more than 65,536 distances by counting passes). The
+per-frame loop 3.2k / 4.4k / 2.3k frames/s (0.57 / 4.1 / 47 s, peak 0.8 / 8.1 MB at 1 / 10
+minutes): x80-140. Association of the simulated 10-minute session costs 0.2 s cold, 0.09 s
+from the cache, so the cache saves next to nothing (evaluate 32 s with it, 15 s without;
+record 8.8 s with, 7.0 s without: noise on this machine).
 """
 
 from __future__ import annotations
