@@ -6,19 +6,24 @@ save record and evaluate on a simulated 10-minute session.
 
 Part 1 builds association rows directly (five sensors at 30 Hz, a walker losing each sensor
 about once a minute, so every sensor has many body ids and the old loop cannot take its
-one-id shortcut) and times ``associate`` and the legacy loop (copied below from commit
-0e12daf) on the same rows; peak memory is tracemalloc's peak during the call.
+one-id shortcut; and the same walker with one body id per sensor throughout) and times
+``associate`` and the legacy loop (copied below from commit 0e12daf) on the same rows; peak
+memory is tracemalloc's peak during a second call (tracemalloc slows what it watches, so it
+is off while timing), next to the int32 labels it must return.
 
 Part 2 simulates a 10-minute walk_circle session, runs ``kinlog sync`` (which writes
 ``.kinlog/association.npz``), then times ``Session.association()`` cold (cache removed) and
 warm, and ``kinlog evaluate`` / ``kinlog record`` with and without the cache.
 
-Measured on a shared 2-core machine (load ~8): tracks 68k / 25k / 36k grid frames/s on 1 /
-10 / 60 minutes (0.03 / 0.7 / 3.0 s, peak 0.8 / 7.4 / 45 MB: the rows themselves, no
-per-frame state), the per-frame loop 235 / 230 / 321 frames/s (7.7 / 78 / 336 s, peak 0.8 /
-8.1 / 49 MB): x100 and more. Association of the simulated 10-minute session costs 0.2 s cold,
-so the cache saves next to nothing any more (evaluate 68 s with, 76 s without; record 21.6 s
-with, 20.4 s without: noise on this machine).
+Measured on the shared 2-core Intel Xeon (Python 3.11.7, load about 3): tracks 276k / 399k /
+324k grid frames/s on 1 / 10 / 60 minutes (0.007 / 0.045 / 0.33 s), peak 0.2 / 0.6 / 2.6 MB
+of which 0.03 / 0.34 / 2.0 MB are the labels (before, with every track a copy of its rows:
+0.8 / 7.4 / 45 MB); one body id per sensor 0.2 / 1.9 / 3.3 MB, flat from about ten minutes
+(windows of 16,384 frames, medians of more than 65,536 distances by counting passes). The
+per-frame loop 3.2k / 4.4k / 2.3k frames/s (0.57 / 4.1 / 47 s, peak 0.8 / 8.1 MB at 1 / 10
+minutes): x80-140. Association of the simulated 10-minute session costs 0.2 s cold, 0.09 s
+from the cache, so the cache saves next to nothing (evaluate 32 s with it, 15 s without;
+record 8.8 s with, 7.0 s without: noise on this machine).
 """
 
 from __future__ import annotations
@@ -148,28 +153,45 @@ def _label_untracked(sensors: list[SensorRows], labels: list[np.ndarray]) -> Non
                 label[missing & (sensor.body == body)] = np.bincount(known).argmax()
 
 
-def measure(fn, rows: list[SensorRows]) -> dict[str, float]:
-    """Seconds, grid frames/s and tracemalloc peak (MB) of one association call."""
+def steady_rows(minutes: float, seed: int = 0) -> list[SensorRows]:
+    """The same walker and sensors, each keeping one body id throughout (the common case:
+    one track a sensor as long as the session)."""
+    return [SensorRows(r.name, r.frame, np.full(len(r.frame), s), r.torso)
+            for s, r in enumerate(synthetic_rows(minutes, seed))]  # fmt: skip
+
+
+def measure(fn, rows: list[SensorRows], memory: bool = True) -> dict[str, float]:
+    """Seconds and grid frames/s of one association call, and (``memory``) tracemalloc's
+    peak (MB) in a second call: tracemalloc slows what it watches, so it does not run
+    during the timed call."""
     frames = int(max(r.frame.max() for r in rows)) + 1
-    tracemalloc.start()
     start = time.perf_counter()
     result = fn(rows, 1 / 30)
     elapsed = time.perf_counter() - start
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
     main = result.observations[result.main]
-    return {"seconds": round(elapsed, 3), "frames_per_s": round(frames / elapsed),
-            "peak_mb": round(peak / 2**20, 1), "bodies": len(result.observations),
-            "main_share": round(main / sum(result.observations.values()), 4)}  # fmt: skip
+    out = {"seconds": round(elapsed, 3), "frames_per_s": round(frames / elapsed),
+           "bodies": len(result.observations),
+           "main_share": round(main / sum(result.observations.values()), 4)}  # fmt: skip
+    if memory:
+        tracemalloc.start()
+        fn(rows, 1 / 30)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        labels = sum(len(r.frame) for r in rows) * 4  # int32 labels, what must grow
+        out |= {"peak_mb": round(peak / 2**20, 2), "labels_mb": round(labels / 2**20, 2)}
+    return out
 
 
-def part1(minutes: list[float], legacy_limit: float) -> dict[str, object]:
+def part1(minutes: list[float], legacy_limit: float, legacy_memory_limit: float
+          ) -> dict[str, object]:  # fmt: skip
+    associate(synthetic_rows(0.5), 1 / 30)  # numpy's first-call allocations, not counted
     out = {}
     for m in minutes:
         rows = synthetic_rows(m)
-        entry = {"rows": sum(len(r.frame) for r in rows), "new": measure(associate, rows)}
+        entry = {"rows": sum(len(r.frame) for r in rows), "new": measure(associate, rows),
+                 "one_id_per_sensor": measure(associate, steady_rows(m))}  # fmt: skip
         if m <= legacy_limit:
-            entry["legacy"] = measure(legacy_associate, rows)
+            entry["legacy"] = measure(legacy_associate, rows, m <= legacy_memory_limit)
         out[f"{m:g} min"] = entry
     return out
 
@@ -215,23 +237,26 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, nargs="+", default=[1, 10, 60])
     parser.add_argument("--legacy-limit", type=float, default=60,
                         help="run the old loop only up to this many minutes")  # fmt: skip
+    parser.add_argument("--legacy-memory-limit", type=float, default=10,
+                        help="measure the old loop's memory up to this many minutes")  # fmt: skip
     parser.add_argument("--session-minutes", type=float, default=10)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    doc = {"association": part1(args.minutes, args.legacy_limit)}
+    doc = {"association": part1(args.minutes, args.legacy_limit, args.legacy_memory_limit)}
     if args.session_minutes > 0:
         doc["cache"] = part2(args.session_minutes)
     if args.json:
         print(json.dumps(doc, indent=2))
         return
     for name, entry in doc["association"].items():
-        new, old = entry["new"], entry.get("legacy")
+        new, old, one = entry["new"], entry.get("legacy"), entry["one_id_per_sensor"]
         line = (f"{name}: {entry['rows']} rows; tracks {new['seconds']} s "
-                f"({new['frames_per_s']} frames/s, peak {new['peak_mb']} MB, "
-                f"main share {new['main_share']})")  # fmt: skip
+                f"({new['frames_per_s']} frames/s, peak {new['peak_mb']} MB with "
+                f"{new['labels_mb']} MB of labels, main share {new['main_share']}); one id a "
+                f"sensor {one['seconds']} s, peak {one['peak_mb']} MB")  # fmt: skip
         if old:
             line += (f"; per-frame loop {old['seconds']} s ({old['frames_per_s']} frames/s, "
-                     f"peak {old['peak_mb']} MB, {old['bodies']} bodies, main share "
+                     f"peak {old.get('peak_mb', '-')} MB, {old['bodies']} bodies, main share "
                      f"{old['main_share']}): x{old['seconds'] / new['seconds']:.0f}")  # fmt: skip
         print(line)
     if "cache" in doc:
