@@ -56,6 +56,22 @@ class SmoothedTrack:
             position_velocity_covariance=self.position_velocity_covariance[frame].copy(),
         )
 
+    def replace_block(self, start: int, result: BlockResult) -> BlockResult:
+        """`replace_estimate` of every frame of a block at once: a copy of the forward
+        ``result`` of frames ``start .. start + n`` with the smoothed estimate in its position,
+        velocity and covariance fields (fresh arrays); every other field is the forward
+        block's own array."""
+        stop = start + result.n_frames
+        if stop > len(self.t_ns) or not np.array_equal(result.t_ns, self.t_ns[start:stop]):
+            raise FusionError(f"the block's times are not those of frames {start} to {stop}")
+        return result._replace(
+            position=self.position[start:stop].copy(),
+            velocity=self.velocity[start:stop].copy(),
+            position_variance=self.position_variance[start:stop].copy(),
+            velocity_variance=self.velocity_variance[start:stop].copy(),
+            position_velocity_covariance=self.position_velocity_covariance[start:stop].copy(),
+        )
+
 
 _KEPT = (
     "t_ns",

@@ -20,7 +20,7 @@ import tomli_w
 from converters.arrow_file import atomic_path
 from converters.schema import kinlog_version, positions_array, tracking_array
 from converters.skeletons import SkeletonModel
-from fusion import FrameGroup, FusionConfig, StepResult
+from fusion import FusionConfig
 from kinlog.errors import KinlogError
 from kinlog.record import blueprint as style
 from kinlog.record.blueprint import Scene, blueprint
@@ -32,6 +32,7 @@ from kinlog.record.layout import (
     view_coordinates,
 )
 from kinlog.record.live import FLUSH_TIMEOUT_S, LiveOptions, serve_until_interrupted
+from kinlog.session.blocks import RowQueue, SessionBlock, finite_xyz
 from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
 from kinlog.session.sync import SyncPlan
@@ -41,6 +42,14 @@ CHUNK_FRAMES = 512
 
 
 MOCAP_CHUNK_ROWS = 4096
+
+
+PRIMARY_FIELDS = ("noise", "swapped")
+"""The primary method's result fields every recording logs: its trust (the weights that size
+each sensor's points) follows from them."""
+
+DIAGNOSTIC_FIELDS = ("vote", "fast", "d2", "theta", "fused_noise", "innovation")
+"""The primary method's further result fields the diagnostics log."""
 
 
 PER_SENSOR = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
@@ -101,16 +110,6 @@ class RecordSummary:
     sizes: dict[str, int]  # uncompressed bytes per entity family (see size_report)
     recording_id: str = ""
     recording_name: str = ""
-
-
-@dataclass
-class _Chunk:
-    """Logged frames of one chunk: indices, times, groups and each method's results."""
-
-    frames: list[int] = field(default_factory=list)
-    times: list[int] = field(default_factory=list)
-    groups: list[FrameGroup] = field(default_factory=list)
-    results: dict[str, list[StepResult]] = field(default_factory=dict)
 
 
 class Recorder:
@@ -289,23 +288,36 @@ class Recorder:
     # -- streaming ----------------------------------------------------------------------
     def run(self) -> int:
         """Fuse with every method, logging a chunk at a time; returns frames logged."""
-        methods = self.options.methods
-        chunk, logged = _Chunk(results={m: [] for m in methods}), 0
-        for block in self.session.run(methods, self.options.config, self.plan):
-            for k, frame in enumerate(block.frames):
-                if frame % self.options.decimate:
-                    continue
-                chunk.frames.append(frame)
-                chunk.times.append(block.groups[k].t_ns)
-                chunk.groups.append(block.groups[k])
-                for m, results in block.results.items():
-                    chunk.results[m].append(results[k])
-                if len(chunk.frames) >= CHUNK_FRAMES:
-                    logged += self._flush(chunk)
-                    chunk = _Chunk(results={m: [] for m in methods})
-        logged += self._flush(chunk)
+        queue, logged = RowQueue(), 0
+        for block in self.session.run(self.options.methods, self.options.config, self.plan):
+            queue.put(self._logged(block))
+            for chunk in queue.chunks(CHUNK_FRAMES):
+                logged += self._flush(chunk)
+        logged += self._flush(queue.take())
         self._log_mocap()
         return logged
+
+    def _kept_rows(self, block: SessionBlock) -> slice | np.ndarray:
+        """The rows of ``block`` that are logged: every ``decimate``-th grid frame."""
+        if self.options.decimate == 1:
+            return slice(None)
+        return np.flatnonzero(np.asarray(block.frames) % self.options.decimate == 0)
+
+    def _logged(self, block: SessionBlock) -> dict[str, np.ndarray]:
+        """What `_flush` logs of ``block``, by name, for its logged frames only: grid index,
+        time, every sensor's observations, each method's estimate and the primary method's
+        trust and (with diagnostics) every logged intermediate."""
+        obs = block.observations
+        arrays = {"frame": np.arange(block.start, block.start + len(block)), "t_ns": obs.t_ns,
+                  "positions": obs.positions, "valid": obs.valid}  # fmt: skip
+        primary = block.arrays[self.options.methods[0]]
+        names = PRIMARY_FIELDS + (DIAGNOSTIC_FIELDS if self.options.diagnostics else ())
+        arrays |= {f"primary.{name}": getattr(primary, name) for name in names}
+        if self.options.diagnostics:
+            arrays["tracking_state"] = obs.tracking_state
+        arrays |= {f"{m}.position": block.arrays[m].position for m in self.options.methods}
+        rows = self._kept_rows(block)
+        return {name: values[rows] for name, values in arrays.items()}
 
     def run_other_body(self, body: int) -> None:
         """Another person in the scene: the primary method's fused skeleton at
@@ -313,32 +325,31 @@ class Recorder:
         ``world/<sensor>/body_<id>/skeleton`` (diagnostics and errors stay the subject's)."""
         plan = self.session.plan(body)
         method = self.options.methods[0]
-        buffer: list[tuple[int, FrameGroup, StepResult]] = []
-        for frame, (group, result) in enumerate(
-            self.session.fuse(method, self.options.config, plan)
-        ):
-            if frame % self.options.decimate == 0:
-                buffer.append((frame, group, result))
-            if len(buffer) >= CHUNK_FRAMES:
-                self._flush_body(body, buffer)
-                buffer = []
-        self._flush_body(body, buffer)
+        queue = RowQueue()
+        for block in self.session.run(method, self.options.config, plan):
+            obs, rows = block.observations, self._kept_rows(block)
+            arrays = {"frame": np.arange(block.start, block.start + len(block)),
+                      "t_ns": obs.t_ns, "positions": obs.positions, "valid": obs.valid,
+                      "estimate": block.arrays[method].position}  # fmt: skip
+            queue.put({name: values[rows] for name, values in arrays.items()})
+            for chunk in queue.chunks(CHUNK_FRAMES):
+                self._flush_body(body, chunk)
+        self._flush_body(body, queue.take())
 
-    def _flush_body(self, body: int, buffer: list[tuple[int, FrameGroup, StepResult]]) -> None:
-        if not buffer:
+    def _flush_body(self, body: int, chunk: dict[str, np.ndarray]) -> None:
+        if not chunk:
             return
-        frames = np.array([f for f, _, _ in buffer])
-        index = self._indexes(frames, np.array([g.t_ns for _, g, _ in buffer], dtype=np.int64))
-        positions = np.stack([g.positions for _, g, _ in buffer])
-        observed = np.stack([g.valid for _, g, _ in buffer]) & np.isfinite(positions).all(-1)
+        index = self._indexes(chunk["frame"], chunk["t_ns"])
+        positions = chunk["positions"]
+        observed = chunk["valid"] & finite_xyz(positions)
         for s, sensor in enumerate(self.sensors):
             path = f"world/{sensor}/body_{body}/skeleton"
             hide_labels(self.rec, path)
             self._send_skeleton(path, index, positions[:, s], observed[:, s], s + 1)
-        estimate = np.stack([r.position for _, _, r in buffer])
+        estimate = chunk["estimate"]
         path = f"world/fused/body_{body}/skeleton"
         hide_labels(self.rec, path, style.FUSED_RADIUS)
-        self._send_skeleton(path, index, estimate, np.isfinite(estimate).all(-1), 100)
+        self._send_skeleton(path, index, estimate, finite_xyz(estimate), 100)
 
     def _indexes(self, frames: np.ndarray | None, t_ns: np.ndarray) -> list[rr.TimeColumn]:
         return time_indexes(frames, t_ns, self.plan.grid.anchor_ns)
@@ -350,19 +361,18 @@ class Recorder:
     def _scalars(self, path: str, index: list[rr.TimeColumn], values: np.ndarray) -> None:
         self._send(path, index, rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
-    def _flush(self, chunk: _Chunk) -> int:
-        if not chunk.frames:
+    def _flush(self, chunk: dict[str, np.ndarray]) -> int:
+        """Log one chunk of frames (`_logged`'s arrays, ``CHUNK_FRAMES`` rows at most)."""
+        if not chunk:
             return 0
-        frames = np.array(chunk.frames)
-        t_ns = np.array(chunk.times, dtype=np.int64)
+        frames, t_ns = chunk["frame"], chunk["t_ns"]
         index = self._indexes(frames, t_ns)
-        positions = np.stack([g.positions for g in chunk.groups])  # (n, S, J, 3)
-        observed = np.stack([g.valid for g in chunk.groups]) & np.isfinite(positions).all(-1)
+        positions = chunk["positions"]  # (n, S, J, 3)
+        observed = chunk["valid"] & finite_xyz(positions)
         primary = self.options.methods[0]
-        results = chunk.results[primary]
-        noise = np.stack([r.noise for r in results]).astype(np.float64)  # (n, S, J)
+        noise = np.asarray(chunk["primary.noise"], dtype=np.float64)  # (n, S, J)
         weights = observation_weights(noise)
-        swapped = np.stack([r.swapped for r in results]).astype(bool)  # (n, S)
+        swapped = chunk["primary.swapped"].astype(bool)  # (n, S)
         # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
         by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
         radii = style.weight_radius(by_point)
@@ -376,7 +386,7 @@ class Recorder:
                 radii[:, s],
             )
         for method in self.options.methods:
-            estimate = np.stack([r.position for r in chunk.results[method]])
+            estimate = chunk[f"{method}.position"]
             path = (
                 "world/fused/skeleton" if method == primary else f"world/methods/{method}/skeleton"
             )
@@ -384,13 +394,13 @@ class Recorder:
                 path,
                 index,
                 estimate,
-                np.isfinite(estimate).all(-1),
+                finite_xyz(estimate),
                 100 if method == primary else 101,
             )
         if self.options.diagnostics:
-            self._send_diagnostics(frames, t_ns, results, chunk.groups, noise, weights)
+            self._send_diagnostics(frames, t_ns, index, chunk, noise, weights)
         if self.truth is not None:
-            self._send_errors(index, t_ns, chunk.results)
+            self._send_errors(index, t_ns, chunk)
         return len(frames)
 
     def _send_skeleton(
@@ -409,25 +419,24 @@ class Recorder:
         self,
         frames: np.ndarray,
         t_ns: np.ndarray,
-        results: list[StepResult],
-        groups: list[FrameGroup],
+        index: list[rr.TimeColumn],
+        chunk: dict[str, np.ndarray],
         noise: np.ndarray,
         weights: np.ndarray,
     ) -> None:
-        index = self._indexes(frames, t_ns)
         sd_cm, capped = noise_sd_cm(noise)
-        vote = np.stack([r.vote for r in results]).astype(np.float64)
-        fast = np.stack([r.fast for r in results]).astype(bool)  # (n, J)
+        vote = chunk["primary.vote"].astype(np.float64)
+        fast = chunk["primary.fast"].astype(bool)  # (n, J)
         discontinuous = discontinuous_observations(vote, fast, noise)
         per_sensor = {
             "weight": weights,
             "noise": sd_cm,
-            "d2": np.stack([r.d2 for r in results]),
+            "d2": chunk["primary.d2"],
             "vote": vote,
-            "theta": 100 * np.stack([r.theta for r in results]),
-            "tracking_state": np.stack([g.tracking_state for g in groups]),
+            "theta": 100 * chunk["primary.theta"],
+            "tracking_state": chunk["tracking_state"],
         }
-        swapped = np.stack([r.swapped for r in results]).astype(np.float64)  # (n, S)
+        swapped = chunk["primary.swapped"].astype(np.float64)  # (n, S)
         for s, sensor in enumerate(self.sensors):
             for quantity, values in per_sensor.items():
                 self._scalars(f"fusion/{quantity}/{sensor}", index, values[:, s])
@@ -443,11 +452,11 @@ class Recorder:
             for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
                 share = mask.sum(axis=2) / seen.sum(axis=2)  # NaN: the sensor saw nothing
                 self._scalars(f"fusion/{flag}_share", index, share)
-        fused_noise = np.stack([r.fused_noise for r in results]).astype(np.float64)
+        fused_noise = chunk["primary.fused_noise"].astype(np.float64)
         per_joint = {
             "fast": fast,
             "fused_noise": 100 * np.sqrt(fused_noise),
-            "innovation": 100 * np.linalg.norm(np.stack([r.innovation for r in results]), axis=-1),
+            "innovation": 100 * np.linalg.norm(chunk["primary.innovation"], axis=-1),
         }
         for quantity, values in per_joint.items():
             self._scalars(f"fusion/{quantity}", index, values)
@@ -456,15 +465,15 @@ class Recorder:
             self._scalars(f"{focus}/{quantity}", index, per_sensor[quantity][:, :, self.focus])
 
     def _send_errors(
-        self, index: list[rr.TimeColumn], t_ns: np.ndarray, results: dict[str, list[StepResult]]
+        self, index: list[rr.TimeColumn], t_ns: np.ndarray, chunk: dict[str, np.ndarray]
     ) -> None:
         assert self.truth is not None
         truth = self.truth(t_ns)
-        present = np.asarray(np.isfinite(truth).all(-1))
+        present = finite_xyz(truth)
         self._send_skeleton("world/truth/skeleton", index, truth, present, 199)
         evaluation = list(self.skeleton.evaluation)
-        for method, res in results.items():
-            estimate = np.stack([r.position for r in res])
+        for method in self.options.methods:
+            estimate = chunk[f"{method}.position"]
             error_cm = 100 * np.linalg.norm(estimate - truth, axis=-1)
             with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -482,7 +491,7 @@ class Recorder:
                 rows = table.slice(start, MOCAP_CHUNK_ROWS)
                 t_ns = rows.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
                 points = positions_array(rows).astype(np.float64) @ rot.T + shift
-                present = (tracking_array(rows) > 0) & np.isfinite(points).all(-1)
+                present = (tracking_array(rows) > 0) & finite_xyz(points)
                 self._send_skeleton(
                     "world/mocap/skeleton", self._indexes(None, t_ns), points, present, 200 + m
                 )

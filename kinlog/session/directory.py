@@ -2,9 +2,10 @@
 
 ``create_session`` converts each input (any format the converters read) into
 ``DIR/<name>.arrow`` and writes the manifest; ``open_session`` gives a :class:`Session`,
-whose :meth:`Session.frames` yields ``fusion.FrameGroup``s on the reference's grid in the
-global frame, a chunk of grid frames at a time, and :meth:`Session.fuse` runs a fusion method
-over them.
+whose :meth:`Session.blocks` yields the observations on the reference's grid in the global
+frame as arrays, a chunk of grid frames at a time (:meth:`Session.frames` one
+``fusion.FrameGroup`` per frame), and :meth:`Session.run` fuses methods over them
+(:meth:`Session.fuse` one method, frame by frame).
 
 Sources are memory-mapped Arrow files: a chunk of frames is gathered with ``take`` from the
 mapped columns, so memory stays bounded by the chunk, not the session.
@@ -22,7 +23,7 @@ import tomllib
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -59,6 +60,7 @@ from kinlog.session.association import (
     associate,
     torso_centres,
 )
+from kinlog.session.blocks import SessionBlock
 from kinlog.session.clock import OffsetEstimate, offset_candidates, speed_signal
 from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import (
@@ -446,9 +448,25 @@ class Session:
         stop_at: int | None = None,
         calibrated_only: bool = False,
     ) -> Iterator[FrameGroup]:
-        """Frame groups on the grid frames [first, stop_at), in order, in the global frame;
-        chunked reads. ``calibrated_only`` (what `run` fuses): uncalibrated Kinects
-        (`calibration_state`) are never valid, their frame not being the global one."""
+        """Frame groups on the grid frames [first, stop_at), in order, in the global frame:
+        the per-frame view of `blocks` (chunked reads). ``calibrated_only`` (what `run`
+        fuses): uncalibrated Kinects (`calibration_state`) are never valid, their frame not
+        being the global one."""
+        for block in self.blocks(plan, chunk, first, stop_at, calibrated_only):
+            yield from block.groups
+
+    def blocks(
+        self,
+        plan: SyncPlan | None = None,
+        chunk: int = CHUNK_FRAMES,
+        first: int = 0,
+        stop_at: int | None = None,
+        calibrated_only: bool = False,
+    ) -> Iterator[SessionBlock]:
+        """The grid frames [first, stop_at) as blocks of at most ``chunk`` frames (starting
+        at ``first``, every ``chunk`` frames), each block's observations gathered from the
+        mapped sources with one take per sensor, as arrays: what `run` fuses, without
+        results. ``calibrated_only`` as in `frames`."""
         plan = plan or self.plan()
         sensors = self.sensors()
         usable = np.array([not calibrated_only or st != "uncalibrated"
@@ -463,8 +481,8 @@ class Session:
                 tracking > 0
             )
             self.release_pages()
-            for i, t_ns in enumerate(plan.grid.times(start, stop).tolist()):
-                yield FrameGroup(t_ns, positions[i], tracking[i], valid[i])
+            times = plan.grid.times(start, stop).astype(np.int64, copy=False)
+            yield SessionBlock(start, FrameBlock(times, positions, tracking, valid))
 
     def geometry(self) -> SensorGeometry:
         """The rig as fusion needs it for swap correction and the adaptive vote threshold:
@@ -519,11 +537,13 @@ class Session:
 
         ``methods`` is one method name, several (all with ``config``, default
         `FusionConfig()`), or a mapping of name to its own config. Each block holds the
-        frames' observations and, per method, one `StepResult` per frame, so fuse, record,
-        evaluate and export all see the same results. A smoothing method (``smoothed``) is
-        handled here and nowhere else: it is run forward once over the whole session first,
-        and its smoothed estimate replaces the forward one in every result it yields (its
-        track costs O(frames x joints); every other method's memory is one block)."""
+        frames' observations (a `FrameBlock`) and, per method, its results over them (a
+        `BlockResult`: the kernel's own arrays; ``groups`` and ``results`` give them frame by
+        frame), so fuse, record, evaluate and export all see the same results. A smoothing
+        method (``smoothed``) is handled here and nowhere else: it is run forward once over
+        the whole session first, and its smoothed estimate replaces the forward one in every
+        block it yields (its track costs O(frames x joints); every other method's memory is
+        one block)."""
         configs = _method_configs(methods, config)
         plan = plan or self.plan()
         self.warn_if_not_ready()
@@ -540,21 +560,14 @@ class Session:
         tracks: dict[str, SmoothedTrack] = {}
         for name, step in steps.items():
             if isinstance(step, SmoothingMethod):
-                for group in self.frames(plan, chunk, first, stop, calibrated_only=True):
-                    step.step(group)
+                for block in self.blocks(plan, chunk, first, stop, calibrated_only=True):
+                    step.run_block(block.observations)
                 if stop > first:
                     tracks[name] = step.finish()
                 steps[name] = self.method(name, configs[name])
-        groups: list[FrameGroup] = []
-        start = first
         usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
-        for frame, group in enumerate(self.frames(plan, chunk, first, stop), start=first):
-            groups.append(group)
-            if len(groups) == chunk:
-                yield _fused_block(start, groups, steps, tracks, first, usable)
-                start, groups = frame + 1, []
-        if groups:
-            yield _fused_block(start, groups, steps, tracks, first, usable)
+        for block in self.blocks(plan, chunk, first, stop):
+            yield _fused_block(block, steps, tracks, first, usable)
 
     def fuse(
         self,
@@ -566,41 +579,6 @@ class Session:
         per-frame view of `run` for a single method."""
         for block in self.run(method, config, plan):
             yield from zip(block.groups, block.results[method], strict=True)
-
-
-@dataclass(frozen=True)
-class SessionBlock:
-    """Consecutive grid frames ``start .. start + len(groups)`` of a session, each method's
-    results beside the observations they were fused from."""
-
-    start: int
-    """Grid index of the block's first frame."""
-    groups: list[FrameGroup]
-    """The frames' observations, in the global frame."""
-    results: Mapping[str, Sequence[StepResult]]
-    """Per method name, one result per frame of the block."""
-    arrays: Mapping[str, BlockResult] = field(default_factory=dict)
-    """Per streaming method, the block's results as arrays with a leading frame axis (the
-    kernel's own output; a smoothing method has none, its estimates being replaced)."""
-
-    def __len__(self) -> int:
-        return len(self.groups)
-
-    @property
-    def t_ns(self) -> np.ndarray:
-        """(n,) grid times of the block's frames, ns."""
-        return np.array([g.t_ns for g in self.groups], dtype=np.int64)
-
-    @property
-    def frames(self) -> range:
-        """Grid indices of the block's frames."""
-        return range(self.start, self.start + len(self.groups))
-
-    def stacked(self, method: str, name: str) -> np.ndarray:
-        """One result field of ``method`` over the block, with a leading frame axis."""
-        if method in self.arrays:
-            return np.asarray(getattr(self.arrays[method], name))
-        return np.stack([getattr(r, name) for r in self.results[method]])
 
 
 def _method_configs(
@@ -623,33 +601,27 @@ def _method_configs(
 
 
 def _fused_block(
-    start: int,
-    groups: list[FrameGroup],
+    block: SessionBlock,
     steps: Mapping[str, FusionMethod],
     tracks: Mapping[str, SmoothedTrack],
     segment_start: int = 0,
     usable: np.ndarray | None = None,
 ) -> SessionBlock:
-    """One block of `Session.run`: every method fused over ``groups`` in one compiled call
+    """One block of `Session.run`: every method fused over ``block`` in one compiled call
     (``run_block``; the ``usable`` sensors' observations only, the block keeping every
     sensor's, as observed); a smoothing method's estimate taken from its track of the
-    segment starting at ``segment_start``."""
-    results: dict[str, list[StepResult]] = {}
-    arrays: dict[str, BlockResult] = {}
-    offset = start - segment_start
-    fused = groups
+    segment starting at ``segment_start``, the whole block at once."""
+    observed = block.observations
+    fused = observed
     if usable is not None and not usable.all():
-        fused = [replace(g, valid=g.valid & usable[:, None]) for g in groups]
-    block = FrameBlock.from_groups(fused)
+        fused = observed._replace(valid=observed.valid & usable[None, :, None])
+    arrays: dict[str, BlockResult] = {}
     for name, step in steps.items():
-        out = step.run_block(block)
-        frames = [out.frame(k) for k in range(out.n_frames)]
+        out = step.run_block(fused)
         if name in tracks:
-            frames = [tracks[name].replace_estimate(offset + k, r) for k, r in enumerate(frames)]
-        else:
-            arrays[name] = out
-        results[name] = frames
-    return SessionBlock(start, groups, results, arrays)
+            out = tracks[name].replace_block(block.start - segment_start, out)
+        arrays[name] = out
+    return SessionBlock(block.start, observed, arrays)
 
 
 def session_summary(session: Session) -> dict[str, object]:
