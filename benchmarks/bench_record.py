@@ -50,9 +50,8 @@ methods = ("default", "average", "centre")
 session = open_session({path!r})
 start = time.perf_counter()
 plan = session.plan()
-for m in methods:
-    for _ in session.fuse(m, plan=plan):
-        pass
+for _ in session.run(methods, plan=plan):
+    pass
 fuse_s = time.perf_counter() - start
 session = open_session({path!r})
 start = time.perf_counter()
@@ -66,7 +65,7 @@ peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the 
 session = open_session({path!r})
 start = time.perf_counter()
 plan = session.plan()
-for _ in session.frames(plan):
+for _ in session.blocks(plan):
     pass
 truth = mocap_truth(session)
 truth(plan.grid.times())

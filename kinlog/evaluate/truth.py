@@ -12,6 +12,7 @@ import numpy as np
 from converters.skeletons import SkeletonModel
 from kinlog.errors import KinlogError
 from kinlog.evaluate.metrics import json_number
+from kinlog.session.blocks import finite_xyz
 from kinlog.session.directory import SensorView, Session
 from kinlog.session.markers import MarkerMapping, apply_weights
 from kinlog.session.sync import SourceFrames, source_frames
@@ -83,8 +84,12 @@ class MocapTruth:
     def __call__(self, times_ns: np.ndarray) -> np.ndarray:
         """True positions at ``times_ns`` (session clock), after ``transform``."""
         b = bracket(self.frames.times_ns, times_ns, self.max_gap_ns)
-        lo, hi = (self._joints(np.where(b.inside, self.frames.rows[i], -1)) for i in (b.lo, b.hi))
-        truth = blend(b.weight, lo, hi, np.isfinite(lo).all(-1), np.isfinite(hi).all(-1))
+        n = len(b.lo)
+        rows = np.where(np.concatenate([b.inside, b.inside]),
+                        self.frames.rows[np.concatenate([b.lo, b.hi])], -1)  # fmt: skip
+        both = self._joints(rows)  # the bracketing samples below and above, in one take
+        lo, hi = both[:n], both[n:]
+        truth = blend(b.weight, lo, hi, finite_xyz(lo), finite_xyz(hi))
         return truth @ self.transform[:3, :3].T + self.transform[:3, 3]
 
     def _joints(self, rows: np.ndarray) -> np.ndarray:

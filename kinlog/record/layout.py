@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+import rerun.components as rrc
 
 from converters.schema import COORDINATES
 from converters.skeletons import SkeletonModel
@@ -69,18 +70,40 @@ def send_skeleton(
 ) -> None:
     """One Points3D row per frame with the present joints only (points (n, J, 3), present
     (n, J)), keypoint ids and one class, sent as columns; ``radii`` (n, J), when given, sizes
-    each point (the recorder shows a sensor joint's weight that way)."""
-    lengths = present.sum(axis=1)
+    each point (the recorder shows a sensor joint's weight that way).
+
+    The columns are what ``rr.Points3D.columns(...).partition(lengths)`` makes, built from
+    the component batches and the frames' offsets directly: that call first cuts every
+    component into one-point rows and then cuts them again, which costs more than the
+    sending (a recording sends hundreds of these)."""
     keypoints = np.nonzero(present)[1]
-    columns = rr.Points3D.columns(
-        positions=points[present],
-        keypoint_ids=keypoints,
-        class_ids=np.full(len(keypoints), class_id),
-        radii=None if radii is None else radii[present],
-    ).partition(lengths)
-    # partition() silently drops points when the lengths sum short (DESIGN.md): check it.
-    if int(lengths.sum()) != len(keypoints):
-        raise AssertionError(
-            f"{path}: partition lengths sum to {lengths.sum()}, {len(keypoints)} points"
-        )
+    # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
+    # point can be dropped (partition(lengths) silently drops those beyond a short sum)
+    offsets = np.zeros(len(present) + 1, dtype=np.int32)
+    np.cumsum(present.sum(axis=1), out=offsets[1:])
+    batches = [
+        (_POINTS.descriptor_positions(), rrc.Position3DBatch(points[present])),
+        (_POINTS.descriptor_keypoint_ids(), rrc.KeypointIdBatch(keypoints)),
+        (_POINTS.descriptor_class_ids(), rrc.ClassIdBatch(np.full(len(keypoints), class_id))),
+    ]
+    if radii is not None:
+        batches.append((_POINTS.descriptor_radii(), rrc.RadiusBatch(radii[present])))
+    columns = [rr.ComponentColumn(d, batch, offsets=offsets) for d, batch in batches]
     rec.send_columns(path, indexes=indexes, columns=columns)
+
+
+def scalar_columns(values: np.ndarray) -> list[rr.ComponentColumn]:
+    """``values`` (n, k) as the Scalars column of n rows of k series each: what
+    ``rr.Scalars.columns(scalars=values)`` makes, from the batch and the offsets directly
+    (a recording sends a few thousand of these; the archetype's own path costs twice the
+    sending)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2:
+        raise ValueError(f"scalars need a (frames, series) array, got shape {values.shape}")
+    n, k = values.shape
+    offsets = np.arange(n + 1, dtype=np.int32) * k
+    batch = rrc.ScalarBatch(values.reshape(-1))
+    return [rr.ComponentColumn(_SCALARS.descriptor_scalars(), batch, offsets=offsets)]
+
+
+_POINTS, _SCALARS = rr.Points3D, rr.Scalars

@@ -26,6 +26,7 @@ from kinlog.record import blueprint as style
 from kinlog.record.blueprint import Scene, blueprint
 from kinlog.record.layout import (
     hide_labels,
+    scalar_columns,
     send_skeleton,
     skeleton_class,
     time_indexes,
@@ -359,7 +360,7 @@ class Recorder:
         self.entities.add(path)
 
     def _scalars(self, path: str, index: list[rr.TimeColumn], values: np.ndarray) -> None:
-        self._send(path, index, rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+        self._send(path, index, scalar_columns(values))
 
     def _flush(self, chunk: dict[str, np.ndarray]) -> int:
         """Log one chunk of frames (`_logged`'s arrays, ``CHUNK_FRAMES`` rows at most)."""

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from kinlog.errors import KinlogError
+from kinlog.session.blocks import finite_xyz
 
 Recipe = dict[str, float]
 
@@ -133,9 +134,26 @@ def apply_weights(weights: np.ndarray, positions: np.ndarray) -> np.ndarray:
     NaN propagates through the sum for a used point that is missing (weight > 0); unused
     points (weight 0) are masked out first so their NaN cannot leak in.
     """
+    picked = _selection(weights)
+    if picked is not None:  # each joint is one point as it is: a gather, no arithmetic
+        out = positions[:, np.maximum(picked, 0)]
+        out[:, picked < 0] = np.nan
+        out[~finite_xyz(out)] = np.nan
+        return out
     used = weights > 0
     out = np.einsum("fm,nmc->nfc", weights, np.nan_to_num(positions))
     missing = np.asarray(np.einsum("fm,nm->nf", used, ~np.isfinite(positions).all(axis=2)) > 0)
     unmapped = np.asarray(~used.any(axis=1))
     out[missing | unmapped[None, :]] = np.nan
     return out
+
+
+def _selection(weights: np.ndarray) -> np.ndarray | None:
+    """(J_fused,) the one mocap point each fused joint is (weight exactly 1; -1: none), when
+    the map is such a selection (same names, or renames only), else None. Then the weighted
+    mean is that point itself, bit for bit, and taking it costs a gather instead of a sum
+    over every mocap point of every frame."""
+    nonzero = weights != 0
+    if (nonzero.sum(axis=1) > 1).any() or not (weights[nonzero] == 1.0).all():
+        return None
+    return np.where(nonzero.any(axis=1), nonzero.argmax(axis=1), -1)
