@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 import uuid
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -38,8 +38,11 @@ from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
 from kinlog.session.sync import SyncPlan
 
-# Frames per send_columns chunk: ~17 s of capture; a chunk of 5 sensors' diagnostics is a few MB.
-CHUNK_FRAMES = 512
+# Frames per send_columns chunk: ~34 s of capture, a session block (`Session.run` yields 1024
+# frames, so a chunk is one block's slice, no concatenation); a chunk of one entity stays under
+# a megabyte (a sensor's skeleton ~0.5 MB), its per-call cost spread over twice the frames of
+# 512 (measured: 15 % less CPU time for a 10-minute recording).
+CHUNK_FRAMES = 1024
 
 
 MOCAP_CHUNK_ROWS = 4096
@@ -566,12 +569,26 @@ def discontinuous_observations(vote: np.ndarray, fast: np.ndarray, noise: np.nda
 
 def size_report(path: Path) -> dict[str, int]:
     """Bytes per entity family (``world/<source>``, ``fusion/<quantity>``, ``error/<method>``;
-    the first two path components) in a recording: the uncompressed Arrow size of its chunks,
-    which is what the viewer holds in memory; the file itself is compressed."""
+    the first two path components) in a recording: the uncompressed size of its chunks
+    (about what the viewer holds in memory; the file itself is compressed).
+
+    Read from the file's footer, its chunk manifest, which lists every chunk's entity and
+    uncompressed Arrow IPC size: no chunk is decoded (decoding them all took longer than a
+    tenth of the whole recording). A file without a footer (a stream saved by a viewer) is
+    decoded chunk by chunk instead, each chunk counted by its Arrow size in memory."""
     sizes: dict[str, int] = {}
-    for chunk in rrc.RrdReader(path).stream():
-        family = "/".join(chunk.entity_path.strip("/").split("/")[:2]) or "/"
-        sizes[family] = sizes.get(family, 0) + chunk.to_record_batch().nbytes
+    reader = rrc.RrdReader(path)
+    pairs: Iterable[tuple[str, int]]
+    try:  # the footer's manifest (rerun 0.41's LazyStore._chunk_index: one row per chunk)
+        _, index = reader.store()._internal._chunk_index()
+        entities = index.column("chunk_entity_path").to_pylist()
+        nbytes = index.column("chunk_byte_size_uncompressed").to_pylist()
+        pairs = zip(entities, nbytes, strict=True)
+    except (AttributeError, KeyError, ValueError, NotImplementedError):
+        pairs = ((c.entity_path, c.to_record_batch().nbytes) for c in reader.stream())
+    for entity, size in pairs:
+        family = "/".join(entity.strip("/").split("/")[:2]) or "/"
+        sizes[family] = sizes.get(family, 0) + int(size)
     return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
 
 
