@@ -102,8 +102,7 @@ class Capture:
         )
         collector = FusedCollector(method, meta, self.sensors, diagnostics)
         for block in session.run(method, config, plan):
-            for frame, result in zip(block.frames, block.results[method], strict=True):
-                collector.add(frame, result)
+            collector.add_block(block.start, block.arrays[method])
         return collector.result()
 
     def run(

@@ -210,8 +210,7 @@ def fuse_command(
     outputs = fused_outputs(session, output, diag, plan.grid.rate_hz)
     with outputs, progress("fusing", plan.grid.frames) as update:
         for block in session.run(name, fusion, plan):
-            for frame, result in zip(block.frames, block.results[name], strict=True):
-                outputs.add(frame, result)
+            outputs.add_block(block.start, block.arrays[name])
             update(block.start + len(block))
     doc = {"fused": str(output), "diagnostics": None if diag is None else str(diag),
            "frames": plan.grid.frames, "method": name,

@@ -10,12 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from fusion import METHOD_NAMES, FusionConfig, StepResult
+from fusion import METHOD_NAMES, BlockResult, FusionConfig, StepResult
 from kinlog.errors import KinlogError
 from kinlog.evaluate.metrics import MethodMetrics, MethodTrace, json_number, mean_metrics
 from kinlog.evaluate.scoring import SCORING, Scoring
 from kinlog.evaluate.tables import _pct, format_cell, method_table, motion_table
 from kinlog.evaluate.truth import MAX_GAP_NS, Alignment, MocapTruth, RigidFit, mocap_truth
+from kinlog.session.blocks import finite_xyz
 from kinlog.session.calibration import calibration_error
 from kinlog.session.directory import CHUNK_FRAMES, Session
 from kinlog.session.sync import SyncPlan
@@ -110,11 +111,12 @@ class SessionEvaluation:
         }
 
 
-def observed_joints(result: StepResult) -> np.ndarray:
-    """(J,) bool: the method had an observation of the joint in this frame (one of its sensors
-    has a noise, even an infinite one for a gated-out observation, or its combined measurement
-    is finite, as for the raw baselines, which report no noise)."""
-    return ~np.isnan(result.noise).all(axis=0) | np.isfinite(result.fused_measurement).all(-1)
+def observed_joints(result: StepResult | BlockResult) -> np.ndarray:
+    """(J,) bool, or (n, J) for a block: the method had an observation of the joint in this
+    frame (one of its sensors has a noise, even an infinite one for a gated-out observation,
+    or its combined measurement is finite, as for the raw baselines, which report no
+    noise)."""
+    return ~np.isnan(result.noise).all(axis=-2) | finite_xyz(result.fused_measurement)
 
 
 def fused_chunks(
@@ -127,13 +129,7 @@ def fused_chunks(
         yield (
             block.start,
             block.t_ns,
-            {
-                m: (
-                    block.stacked(m, "position"),
-                    np.stack([observed_joints(r) for r in results]),
-                )
-                for m, results in block.results.items()
-            },
+            {m: (out.position, observed_joints(out)) for m, out in block.arrays.items()},
         )
 
 

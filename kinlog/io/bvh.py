@@ -307,7 +307,8 @@ def _fused_kinect_v2(session: Session, method: str, config: FusionConfig | None,
     if plan.grid.frames == 0:
         raise KinlogError(f"{session.directory}: no frames to export")
     columns = joint_map(session.skeleton, KINECT_V2)
-    points = np.stack([r.position[columns] for _, r in session.fuse(method, config, plan)])
+    points = np.concatenate([block.arrays[method].position[:, columns]
+                             for block in session.run(method, config, plan)])  # fmt: skip
     return points.astype(np.float64), plan
 
 

@@ -24,7 +24,7 @@ def export_parquet(
     plan = session.plan()
     fused, diagnostics = folder / "fused.parquet", folder / "diagnostics.parquet"
     with fused_outputs(session, fused, diagnostics, plan.grid.rate_hz) as outputs:
-        for frame, (_, result) in enumerate(session.fuse(method, config, plan)):
-            outputs.add(frame, result)
+        for block in session.run(method, config, plan):
+            outputs.add_block(block.start, block.arrays[method])
     written |= {"fused": str(fused), "diagnostics": str(diagnostics), "frames": plan.grid.frames}
     return written

@@ -27,9 +27,8 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
-from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -88,8 +87,8 @@ def fused_stream(
     with tempfile.TemporaryDirectory(prefix="kinlog-fused-") as tmp:
         path = Path(tmp) / "fused.arrow"
         with fused_outputs(session, path, None, plan.grid.rate_hz) as outputs:
-            for frame, (_, result) in enumerate(session.fuse(method, config, plan)):
-                outputs.add(frame, result)
+            for block in session.run(method, config, plan):
+                outputs.add_block(block.start, block.arrays[method])
         with ArrowReader(path) as reader:
             yield reader.read_all()
 
@@ -221,19 +220,15 @@ def _grid_points(
     plan: SyncPlan,
     where: OutputFrame | None = None,
 ) -> Iterator[np.ndarray]:
-    """Per grid frame, the (points, 3) positions in metres of :func:`grid_labels` in the
-    frame ``where`` (default: the global frame), NaN where a joint has none (the fused
-    position is NaN exactly where the joint was never observed)."""
-    for group, result in session.fuse(method, config, plan):
-        seen = np.where(group.valid[..., None], group.positions, np.nan)
-        points = np.concatenate([result.position, seen.reshape(-1, 3)])
+    """Per block of grid frames, the (frames, points, 3) positions in metres of
+    :func:`grid_labels` in the frame ``where`` (default: the global frame), NaN where a joint
+    has none (the fused position is NaN exactly where the joint was never observed)."""
+    for block in session.run(method, config, plan):
+        obs = block.observations
+        seen = np.where(obs.valid[..., None], obs.positions, np.nan)
+        fused = block.arrays[method].position
+        points = np.concatenate([fused, seen.reshape(len(block), -1, 3)], axis=1)
         yield points if where is None else where.apply(points)
-
-
-def _chunks(items: Iterable[np.ndarray], size: int) -> Iterator[np.ndarray]:
-    iterator = iter(items)
-    while chunk := list(islice(iterator, size)):
-        yield np.stack(chunk)
 
 
 def _grid_plan(session: Session) -> SyncPlan:
@@ -275,7 +270,7 @@ def export_trc(
     times_s = (plan.grid.times() - plan.grid.anchor_ns) / 1e9
     comment = f"kinlog frame {where.name}: {where.note}"
     with TrcWriter(path, labels, plan.grid.rate_hz, plan.grid.frames, comment=comment) as trc:
-        for chunk in _chunks(_grid_points(session, method, config, plan, where), CHUNK):
+        for chunk in _grid_points(session, method, config, plan, where):
             trc.write(times_s[trc.written : trc.written + len(chunk)], chunk)
     return _grid_doc(path, plan, labels, where)
 
@@ -294,9 +289,7 @@ def export_c3d(
     plan = _grid_plan(session)
     labels = grid_labels(session, markers)
     where = output_frame(session, frame, z_up=True)
-    points = np.concatenate(
-        list(_chunks(_grid_points(session, method, config, plan, where), CHUNK))
-    )
+    points = np.concatenate(list(_grid_points(session, method, config, plan, where)))
     # The C3D reader labels the points with a kinlog convention: a z-up frame (the lab's, or
     # the camera's turned z up without a floor) is lab_z_up; the camera frame keeps its name.
     coordinates = where.name if frame == "camera" else "lab_z_up"

@@ -48,13 +48,16 @@ from converters.schema import (
     make_schema,
 )
 from converters.skeletons import SkeletonModel
-from fusion import StepResult
+from fusion import BlockResult, StepResult
+from kinlog.session.blocks import RowQueue, finite_xyz
 
 FUSED_SOURCE = "fused"
 PER_SENSOR = ("d2", "likelihood", "vote", "likelihood_noise", "noise")
 PER_JOINT = ("fast", "fused_noise", "position_variance", "velocity_variance", "reinitialised")
 PER_JOINT_XYZ = ("fused_measurement", "innovation", "position", "velocity")
 _DTYPES = {"vote": pa.int8(), "fast": pa.bool_(), "reinitialised": pa.bool_()}
+_KEPT = ("t_ns", "dt_s", *PER_SENSOR, *PER_JOINT, *PER_JOINT_XYZ)
+"""The result fields the fused stream and the diagnostics are written from."""
 CHUNK = 1024
 
 
@@ -76,15 +79,14 @@ def diagnostics_schema(sensors: list[str], skeleton: SkeletonModel) -> pa.Schema
     return pa.schema(fields, metadata={b"kinlog": json.dumps(doc).encode()})
 
 
-def fused_tracking(result: StepResult) -> np.ndarray:
-    """(J,) tracking state of the fused joints: 2 (TRACKED) fused, observed this frame; 1
-    (INFERRED) predicted only, no observation this frame (with ``default``'s skeleton-aware
-    coasting: within ``coast_horizon_s`` of the last observation, kept at bone length from its
+def fused_tracking(position: np.ndarray, fused_measurement: np.ndarray) -> np.ndarray:
+    """(..., J) tracking state of the fused joints from a result's ``position`` and
+    ``fused_measurement`` (..., J, 3): 2 (TRACKED) fused, observed this frame; 1 (INFERRED)
+    predicted only, no observation this frame (with ``default``'s skeleton-aware coasting:
+    within ``coast_horizon_s`` of the last observation, kept at bone length from its
     parent); 0 (NOT_TRACKED) no estimate (never observed, or past the coasting horizon)."""
-    state = np.where(np.isfinite(result.position).all(axis=1), INFERRED, NOT_TRACKED)
-    return np.where(np.isfinite(result.fused_measurement).all(axis=1), TRACKED, state).astype(
-        np.uint8
-    )
+    state = np.where(finite_xyz(position), INFERRED, NOT_TRACKED)
+    return np.where(finite_xyz(fused_measurement), TRACKED, state).astype(np.uint8)
 
 
 class FusedOutputs:
@@ -103,7 +105,7 @@ class FusedOutputs:
         self.diag_schema = diagnostics_schema(sensors, skeleton)
         self.paths = (fused_path, diagnostics_path)
         self.report = ConversionReport()
-        self._pending: list[tuple[int, StepResult]] = []
+        self._pending = RowQueue()
         self._stack = ExitStack()
 
     def __enter__(self) -> Self:
@@ -119,44 +121,50 @@ class FusedOutputs:
             self._diag = parquet_writer(self._stack, diag_path, self.diag_schema)
         return self
 
+    def add_block(self, start: int, out: BlockResult) -> None:
+        """Queue the results of grid frames ``start .. start + n``; every full chunk is
+        written."""
+        frames = np.arange(start, start + out.n_frames, dtype=np.int64)
+        self._pending.put({"frame": frames} | {name: getattr(out, name) for name in _KEPT})
+        for chunk in self._pending.chunks(CHUNK):
+            self._write(chunk)
+
     def add(self, frame: int, result: StepResult) -> None:
         """Queue one frame's result; a full chunk is written."""
-        self._pending.append((frame, result))
-        if len(self._pending) >= CHUNK:
-            self._flush()
+        row = {name: np.asarray(getattr(result, name))[None] for name in _KEPT}
+        self._pending.put({"frame": np.array([frame], dtype=np.int64)} | row)
+        for chunk in self._pending.chunks(CHUNK):
+            self._write(chunk)
 
-    def _flush(self) -> None:
-        if not self._pending:
-            return
-        frames = np.array([f for f, _ in self._pending], dtype=np.int64)
-        results = [r for _, r in self._pending]
-        t_ns = np.array([r.t_ns for r in results], dtype=np.int64)
+    def _write(self, chunk: dict[str, np.ndarray]) -> None:
+        """One batch of the fused stream (and of the diagnostics) from a chunk of frames."""
+        frames = chunk["frame"]
+        t_ns = chunk["t_ns"].astype(np.int64)
         self._last = build_batch(
             self.schema, FUSED_SOURCE, frame=frames, device_timestamp_ns=t_ns,
             body_id=np.zeros(len(frames), dtype=np.int64),
-            positions=np.stack([r.position for r in results]),
-            tracking_state=np.stack([fused_tracking(r) for r in results]),
+            positions=chunk["position"],
+            tracking_state=fused_tracking(chunk["position"], chunk["fused_measurement"]),
         )  # fmt: skip
         self._fused.write_batch(self._last)
         self.report.records += len(frames)
         self.report.rows += len(frames)
         if self._diag is not None:
-            self._diag.write_batch(self._diagnostics_batch(frames, t_ns, results))
-        self._pending = []
+            self._diag.write_batch(self._diagnostics_batch(frames, t_ns, chunk))
 
     def _diagnostics_batch(self, frames: np.ndarray, t_ns: np.ndarray,
-                           results: list[StepResult]) -> pa.RecordBatch:  # fmt: skip
+                           chunk: dict[str, np.ndarray]) -> pa.RecordBatch:  # fmt: skip
         columns: list[pa.Array] = [pa.array(frames), pa.array(t_ns),
-                                   pa.array([r.dt_s for r in results], pa.float64())]  # fmt: skip
+                                   pa.array(chunk["dt_s"], pa.float64())]  # fmt: skip
         for field in self.diag_schema.names[3:]:
-            values = np.stack([getattr(r, field) for r in results])
-            columns.append(fixed_list_array(values, self.diag_schema.field(field).type))
+            columns.append(fixed_list_array(chunk[field], self.diag_schema.field(field).type))
         return pa.RecordBatch.from_arrays(columns, schema=self.diag_schema)
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:  # fmt: skip
         if exc is None:
-            self._flush()
+            if len(self._pending):
+                self._write(self._pending.take())
             stored = json.dumps(self.report.to_dict())
             if self.parquet:
                 self._fused.add_key_value_metadata({REPORT_KEY.decode(): stored})

@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from converters.schema import StreamMeta, build_batch, make_schema
-from fusion import StepResult
+from fusion import BlockResult, StepResult
 from kinlog.io.outputs import FUSED_SOURCE, PER_JOINT, PER_SENSOR, fused_tracking
 
 if TYPE_CHECKING:
@@ -100,45 +100,49 @@ class FusedResult:
 
 
 class FusedCollector:
-    """Gathers `StepResult`s frame by frame into a `FusedResult`."""
+    """Gathers a method's results block by block (or frame by frame) into a `FusedResult`."""
 
     def __init__(self, method: str, meta: StreamMeta, sensors: Sequence[str],
                  diagnostics: bool = False) -> None:  # fmt: skip
         self.method, self.meta, self.sensors = method, meta, tuple(sensors)
         self.keep = DIAGNOSTICS if diagnostics else ()
-        self._frames: list[int] = []
-        self._results: list[StepResult] = []
+        self._kept = tuple(dict.fromkeys(("t_ns", "position", "velocity", "position_variance",
+                                          "fused_measurement", *self.keep)))  # fmt: skip
+        self._frames: list[np.ndarray] = []
+        self._fields: dict[str, list[np.ndarray]] = {name: [] for name in self._kept}
+
+    def add_block(self, start: int, out: BlockResult) -> None:
+        """The results of grid frames ``start .. start + n`` (the block's arrays are kept,
+        not copied: each block's are its own)."""
+        self._frames.append(np.arange(start, start + out.n_frames, dtype=np.int64))
+        for name in self._kept:
+            self._fields[name].append(getattr(out, name))
 
     def add(self, frame: int, result: StepResult) -> None:
         """One grid frame's result."""
-        self._frames.append(frame)
-        self._results.append(result)
+        self._frames.append(np.array([frame], dtype=np.int64))
+        for name in self._kept:
+            self._fields[name].append(np.asarray(getattr(result, name))[None])
 
     def result(self) -> FusedResult:
         """Everything added, stacked."""
-        results = self._results
         j = self.meta.skeleton.n_joints
 
         def stacked(name: str, shape: tuple[int, ...]) -> np.ndarray:
-            if not results:
-                return np.zeros((0, *shape))
-            return np.stack([getattr(r, name) for r in results])
+            chunks = self._fields[name]
+            return np.concatenate(chunks) if chunks else np.zeros((0, *shape))
 
         extra: dict[str, Any] = {name: stacked(name, ()) for name in self.keep}
+        position = stacked("position", (j, 3))
         return FusedResult(
             method=self.method,
             meta=self.meta,
             sensors=self.sensors,
-            frame=np.array(self._frames, dtype=np.int64),
-            t_ns=np.array([r.t_ns for r in results], dtype=np.int64),
-            position=stacked("position", (j, 3)),
+            frame=np.concatenate(self._frames) if self._frames else np.zeros(0, np.int64),
+            t_ns=stacked("t_ns", ()).astype(np.int64),
+            position=position,
             velocity=stacked("velocity", (j, 3)),
             position_variance=stacked("position_variance", (j,)),
-            tracking_state=(
-                np.stack([fused_tracking(r) for r in results]).astype(np.uint8)
-                if results
-                else np.zeros((0, j), dtype=np.uint8)
-            ),
+            tracking_state=fused_tracking(position, stacked("fused_measurement", (j, 3))),
             diagnostics=extra,
         )
-

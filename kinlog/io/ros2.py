@@ -173,12 +173,14 @@ def export_ros2(
             markers = writer.add_connection(MARKER_TOPIC, MARKER_ARRAY_TYPE, typestore=store)
             writer.write(tf, max(start, 0),
                          store.serialize_cdr(tf_message(store, poses, start), TF_TYPE))  # fmt: skip
-            for _, result in session.fuse(method, config):
-                points = result.position @ world_from_global[:3, :3].T + world_from_global[:3, 3]
-                doc = arrays(result.t_ns, points)
-                writer.write(markers, max(result.t_ns, 0),
-                             store.serialize_cdr(doc, MARKER_ARRAY_TYPE))  # fmt: skip
-                frames += 1
+            for block in session.run(method, config):
+                fused = block.arrays[method]
+                for t_ns, position in zip(fused.t_ns.tolist(), fused.position, strict=True):
+                    points = position @ world_from_global[:3, :3].T + world_from_global[:3, 3]
+                    doc = arrays(t_ns, points)
+                    writer.write(markers, max(t_ns, 0),
+                                 store.serialize_cdr(doc, MARKER_ARRAY_TYPE))  # fmt: skip
+                    frames += 1
         os.replace(bag, path)
     except OSError as err:
         raise ConversionError(path, f"cannot write: {err.strerror or err}") from err
