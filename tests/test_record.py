@@ -4,6 +4,7 @@ method, the truth on both timelines, labels off, one recording per run."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -296,3 +297,32 @@ def test_record_logs_error_and_truth_against_the_session_mocap(tmp_path: Path) -
     want = mocap_truth(session)(t_ns)
     np.testing.assert_allclose(grid["Points3D:positions"][5], want[5], rtol=1e-6)
     assert len(grid["Points3D:positions"][-1]) == 0  # no truth there: no points
+
+
+def test_record_reports_coverage_of_the_take(tmp_path: Path) -> None:
+    """Both Kinects lose frames 30-44 of 90 (a lost stretch the mocap still covers): record
+    says the body was observed on 75 of the take's 90 frames (83.3 %), against the mocap's
+    span, as evaluate does; without mocap, against the sources' span, which is the same 90
+    frames here (first to last row)."""
+    motion = wave_motion(N_FRAMES, seed=4, noise_seed=0)
+    kept = [k for k in range(N_FRAMES) if not 30 <= k < 45]
+    for i in range(2):
+        write_kinect_csv(tmp_path / f"k{i}.csv", motion, frames=kept)
+    write_kinect_csv(tmp_path / "mocap.csv", motion)
+    kinects = [(f"k{i}", tmp_path / f"k{i}.csv") for i in range(2)]
+    calibration = identity_extrinsics(tmp_path, 2)
+    create_session(tmp_path / "m", kinects, mocap=[("take", tmp_path / "mocap.csv")],
+                   calibration=calibration)  # fmt: skip
+    create_session(tmp_path / "s", kinects, calibration=calibration)
+    for name, span in (("m", "mocap take"), ("s", "sources")):
+        out = tmp_path / f"{name}.rrd"
+        result = runner.invoke(app, ["record", str(tmp_path / name), "-o", str(out), "--json"])
+        assert result.exit_code == 0, result.output
+        coverage = json.loads(result.stdout)["coverage"]
+        assert coverage["span"] == span and coverage["span_frames"] == N_FRAMES
+        assert coverage["observed_frames"] == N_FRAMES - 15
+        assert coverage["share"] == pytest.approx(75 / 90, abs=1e-4)
+        result = runner.invoke(app, ["record", str(tmp_path / name), "-o", str(out)])
+        assert result.exit_code == 0, result.output
+        assert (f"coverage: observed on 75 of the 90 frames of the {span} span (83.3 %)"
+                in result.stderr)  # fmt: skip

@@ -112,6 +112,7 @@ def record_command(
     from kinlog.evaluate.truth import mocap_truth
     from kinlog.record.recorder import RecordOptions, record_session
     from kinlog.session.directory import open_session
+    from kinlog.session.sync import coverage_line
 
     session = open_session(session_dir)
     primary = chosen_method(method, preset, smooth)
@@ -148,6 +149,7 @@ def record_command(
         "bytes": summary.bytes,
         "entities": summary.entities,
         "sizes": summary.sizes,
+        "coverage": summary.coverage,
     }
     if json_out:
         emit_json(doc)
@@ -160,6 +162,9 @@ def record_command(
         f"{summary.bytes / 1e6:.1f} MB) {where} in {summary.seconds:.1f} s"
         + (f"; open it with: rerun {summary.path}" if summary.path and not scratch else "")
     )
+    covered = coverage_line(summary.coverage)
+    if covered:
+        say(f"coverage: {covered}")
     if web and summary.path is not None:
         serve_web_viewer(summary.path, web_port, port)
     if scratch is not None:

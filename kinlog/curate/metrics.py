@@ -349,12 +349,13 @@ def disagreement(session: Session) -> dict[str, float | None]:
     ref = session.reference_index
     names = [s.name for s in session.manifest.kinects]
     distances: list[list[np.ndarray]] = [[] for _ in names]
-    for group in session.frames(session.plan()):
-        tracked = (group.tracking_state == TRACKED) & group.valid
-        both = tracked & tracked[ref]
-        apart = np.linalg.norm(group.positions - group.positions[ref], axis=-1)
+    for block in session.blocks(session.plan()):
+        obs = block.observations
+        tracked = (obs.tracking_state == TRACKED) & obs.valid  # (n, S, J)
+        both = tracked & tracked[:, ref : ref + 1]
+        apart = np.linalg.norm(obs.positions - obs.positions[:, ref : ref + 1], axis=-1)
         for s in range(len(names)):
-            distances[s].append(apart[s, both[s]])
+            distances[s].append(apart[:, s][both[:, s]])
     return {name: _median(np.concatenate(distances[s])) for s, name in enumerate(names)
             if s != ref}  # fmt: skip
 

@@ -19,7 +19,7 @@ from kinlog.evaluate.truth import MAX_GAP_NS, Alignment, MocapTruth, RigidFit, m
 from kinlog.session.blocks import finite_xyz
 from kinlog.session.calibration import calibration_error
 from kinlog.session.directory import CHUNK_FRAMES, Session
-from kinlog.session.sync import SyncPlan
+from kinlog.session.sync import SyncPlan, coverage_line
 
 PAPER_METHODS: tuple[str, ...] = (
     "default",
@@ -305,12 +305,9 @@ class Evaluation:
                 f"{format_cell(truth.overall.jitter_ms2)} m/s^2 and bone std "
                 f"{format_cell(truth.bone_std_cm, 3)} cm (the motion's and the mocap's share)"
             )
-            if s.coverage and s.coverage["span_frames"]:
-                c = s.coverage
-                notes.append(
-                    f"  - observed on {c['observed_frames']} of the {c['span_frames']} frames "
-                    f"of the {c['span']} span ({_pct(c['share'])})"
-                )
+            covered = coverage_line(s.coverage)
+            if covered:
+                notes.append(f"  - {covered}")
             if s.alignment is not None:
                 a = s.alignment
                 shift = ", ".join(f"{v:.4f}" for v in a.matrix[:3, 3])

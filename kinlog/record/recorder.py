@@ -114,6 +114,9 @@ class RecordSummary:
     sizes: dict[str, int]  # uncompressed bytes per entity family (see size_report)
     recording_id: str = ""
     recording_name: str = ""
+    coverage: dict[str, object] = field(default_factory=dict)
+    """The body's observed share of the take (`Session.coverage`): the mocap's span, or
+    without mocap the sources'."""
 
 
 class Recorder:
@@ -695,4 +698,5 @@ def record_session(
         {} if output is None else size_report(output),
         recording_id,
         name,
+        session.coverage(plan),
     )

@@ -20,7 +20,9 @@ counting across segments; each segment is phased on the reference's first frame 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -300,3 +302,15 @@ def plan_sync(sources: list[SourceFrames], reference: int, rate_hz: float | None
         if len(keep) < len(k):
             src.unmatched[COLLISION] += len(k) - len(keep)
     return SyncPlan(grid, sources, rows, times)
+
+
+def coverage_line(coverage: Mapping[str, Any] | None) -> str | None:
+    """`SyncPlan.coverage` (as `Session.coverage` gives it) in words, as ``evaluate`` and
+    ``record`` print it: "observed on 540 of the 601 frames of the mocap m span (89.9 %)";
+    None when there is no span to count against."""
+    if not coverage or not coverage.get("span_frames"):
+        return None
+    return (
+        f"observed on {coverage['observed_frames']} of the {coverage['span_frames']} frames "
+        f"of the {coverage['span']} span ({100 * float(coverage['share']):.1f} %)"
+    )
