@@ -23,6 +23,7 @@ from converters.registry import open_reader
 from converters.rosbag import load_mapping
 from converters.schema import (
     METADATA_KEY,
+    NOT_TRACKED,
     TRACKED,
     StreamMeta,
     build_batch,
@@ -196,9 +197,11 @@ def test_nan_and_infinity_in_azure_json_are_not_tracked(tmp_path: Path) -> None:
 
 
 def arrow_file(path: Path, states: int = TRACKED, x: float = 0.5,
-               edit_meta: object = None, report: object = None) -> Path:  # fmt: skip
+               edit_meta: object = None, report: object = None,
+               missing: bool = False) -> Path:  # fmt: skip
     """A kinlog .arrow of two rows written with pyarrow directly (no bounds check), its
-    metadata document passed through ``edit_meta`` and its report replaced by ``report``."""
+    metadata document passed through ``edit_meta`` and its report replaced by ``report``;
+    with ``missing``, joint 2 of the second row is a plain missing joint (NaN, state 0)."""
     meta = StreamMeta(KINECT_V2, "kinect_v2_camera", "kinect_v2_csv", "x.csv", "0" * 64, "t",
                       30.0)  # fmt: skip
     schema = make_schema(meta)
@@ -206,6 +209,8 @@ def arrow_file(path: Path, states: int = TRACKED, x: float = 0.5,
     pos[1, 0, 0] = x
     tracking = np.full((2, J), TRACKED)
     tracking[1, 1] = states
+    if missing:
+        pos[1, 2], tracking[1, 2] = np.nan, NOT_TRACKED
     batch = build_batch(schema, "x", np.arange(2), np.arange(2) * 33_000_000, np.zeros(2),
                         pos, tracking)  # fmt: skip
     if edit_meta is not None:
@@ -224,11 +229,15 @@ def test_arrow_data_is_validated_not_only_its_schema(tmp_path: Path) -> None:
     refused(arrow_file(tmp_path / "s7.arrow", states=7), "tracking state 7")
     table, report = convert(arrow_file(tmp_path / "nan.arrow", x=math.nan))
     assert tracking_array(table)[1, 0] == 0 and report.invalid_joints[INVALID_NOT_FINITE] == 1
-    # A valid file is read as the memory-mapped views it is: no copy of the positions.
-    valid = arrow_file(tmp_path / "ok.arrow")
-    with ArrowReader(valid) as reader:
-        batch = next(reader.batches())
-        assert positions_array(batch).base is not None and not positions_array(batch).flags.owndata
+    # A valid file is read as the memory-mapped views it is: no copy of the positions; so is
+    # one whose only odd joint is a plain missing one (NaN and not tracked), counted nowhere.
+    for name, missing in (("ok.arrow", False), ("missing.arrow", True)):
+        with ArrowReader(arrow_file(tmp_path / name, missing=missing)) as reader:
+            batch = next(reader.batches())
+            assert positions_array(batch).base is not None
+            assert not positions_array(batch).flags.owndata
+            assert np.isnan(positions_array(batch)[1, 2]).all() == missing
+            assert not reader.report.invalid_joints
 
 
 def _set(key: str, value: object) -> object:
