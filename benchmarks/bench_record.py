@@ -47,38 +47,47 @@ from kinlog.evaluate.truth import mocap_truth
 from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
-session = open_session({path!r})
-start = time.perf_counter()
-plan = session.plan()
-for _ in session.run(methods, plan=plan):
-    pass
-fuse_s = time.perf_counter() - start
-session = open_session({path!r})
-start = time.perf_counter()
-summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
-                         truth=mocap_truth(session))
-record_s = time.perf_counter() - start
+def best(leg):  # each leg {repeat} times in this child, its fastest run (a loaded machine
+    times = []  # slows some runs, never speeds one up)
+    for _ in range({repeat}):
+        start = time.perf_counter()
+        result = leg()
+        times.append(time.perf_counter() - start)
+    return min(times), result
+def fuse_only():
+    session = open_session({path!r})
+    for _ in session.run(methods, plan=session.plan()):
+        pass
+def record():
+    session = open_session({path!r})
+    return record_session(session, {rrd!r}, RecordOptions(methods=methods),
+                          truth=mocap_truth(session))
+fuse_s, _ = best(fuse_only)
+record_s, summary = best(record)
 peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
 # the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
 # the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
 # first, sent to a new file)
-session = open_session({path!r})
-start = time.perf_counter()
-plan = session.plan()
-for _ in session.blocks(plan):
-    pass
-truth = mocap_truth(session)
-truth(plan.grid.times())
-read_s = time.perf_counter() - start
+def read_only():
+    session = open_session({path!r})
+    plan = session.plan()
+    for _ in session.blocks(plan):
+        pass
+    mocap_truth(session)(plan.grid.times())
+read_s, _ = best(read_only)
 import rerun as rr
 import rerun.chunk as rrc
 chunks = list(rrc.RrdReader({rrd!r}).stream())
-rec = rr.RecordingStream("kinlog-bench")
-rec.save({rrd!r} + ".resent")
-start = time.perf_counter()
-rec.send_chunks(chunks)
-rec.flush(timeout_sec=120)
-send_s = time.perf_counter() - start
+sends = []
+for _ in range({repeat}):
+    rec = rr.RecordingStream("kinlog-bench")
+    rec.save({rrd!r} + ".resent")
+    start = time.perf_counter()
+    rec.send_chunks(chunks)
+    rec.flush(timeout_sec=120)
+    sends.append(time.perf_counter() - start)
+    rec.disconnect()
+send_s = min(sends)
 del chunks
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
                   "read_only_s": read_s, "send_only_s": send_s,
@@ -92,10 +101,11 @@ def child(code: str) -> str:
     return done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
 
 
-def measure(folder: Path, minutes: float) -> dict[str, float]:
+def measure(folder: Path, minutes: float, repeat: int) -> dict[str, float]:
     session = folder / f"session_{minutes:g}min"
     child(SIMULATE.format(path=str(session), seconds=minutes * 60))
-    out = json.loads(child(RECORD.format(path=str(session), rrd=str(folder / "r.rrd"))))
+    code = RECORD.format(path=str(session), rrd=str(folder / "r.rrd"), repeat=repeat)
+    out = json.loads(child(code))
     out["frames_per_s"] = out["frames"] / out["record_s"]
     out["ratio_to_fuse_only"] = out["record_s"] / out["fuse_only_s"]
     out["ratio_to_read_plus_send"] = out["record_s"] / (out["read_only_s"] + out["send_only_s"])
@@ -105,13 +115,16 @@ def measure(folder: Path, minutes: float) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="runs of each leg in its child; the fastest counts")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        long = measure(Path(tmp), args.minutes)
-        short = measure(Path(tmp), 1.0)
+        long = measure(Path(tmp), args.minutes, args.repeat)
+        short = measure(Path(tmp), 1.0, args.repeat)
     doc = {
         "machine": platform.machine(),
+        "repeat": args.repeat,
         "python": platform.python_version(),
         f"{args.minutes:g}min": long,
         "1min": short,

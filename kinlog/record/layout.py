@@ -76,18 +76,25 @@ def send_skeleton(
     the component batches and the frames' offsets directly: that call first cuts every
     component into one-point rows and then cuts them again, which costs more than the
     sending (a recording sends hundreds of these)."""
-    keypoints = np.nonzero(present)[1]
+    # the present points in row-major order, as points[present] gives them, taken by flat
+    # index from a contiguous (n * J, 3): a boolean mask over a strided (n, J, 3) is ten
+    # times slower (the recorder sends a few hundred of these)
+    flat = np.flatnonzero(present)
+    n_joints = present.shape[1]
+    keypoints = flat % n_joints
     # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
     # point can be dropped (partition(lengths) silently drops those beyond a short sum)
     offsets = np.zeros(len(present) + 1, dtype=np.int32)
     np.cumsum(present.sum(axis=1), out=offsets[1:])
+    taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0)
     batches = [
-        (_POINTS.descriptor_positions(), rrc.Position3DBatch(points[present])),
+        (_POINTS.descriptor_positions(), rrc.Position3DBatch(taken)),
         (_POINTS.descriptor_keypoint_ids(), rrc.KeypointIdBatch(keypoints)),
         (_POINTS.descriptor_class_ids(), rrc.ClassIdBatch(np.full(len(keypoints), class_id))),
     ]
     if radii is not None:
-        batches.append((_POINTS.descriptor_radii(), rrc.RadiusBatch(radii[present])))
+        sizes = np.ascontiguousarray(radii).reshape(-1).take(flat)
+        batches.append((_POINTS.descriptor_radii(), rrc.RadiusBatch(sizes)))
     columns = [rr.ComponentColumn(d, batch, offsets=offsets) for d, batch in batches]
     rec.send_columns(path, indexes=indexes, columns=columns)
 

@@ -383,11 +383,12 @@ class Recorder:
         # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
         by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
         radii = style.weight_radius(by_point)
+        by_sensor = np.ascontiguousarray(positions.transpose(1, 0, 2, 3))  # one copy, not S
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
                 f"world/{sensor}/skeleton",
                 index,
-                positions[:, s],
+                by_sensor[s],
                 observed[:, s],
                 s + 1,
                 radii[:, s],
