@@ -96,7 +96,7 @@ def test_row_queue_gives_exact_chunks_in_order() -> None:
     for size in (5, 0, 7, 3):
         queue.put({"a": rows[start : start + size], "b": 2 * rows[start : start + size]})
         start += size
-    chunks = queue.chunks(4)
+    chunks = [queue.take(4) for _ in range(3)]
     assert [len(c["a"]) for c in chunks] == [4, 4, 4] and len(queue) == 3
     rest = queue.take()
     assert len(queue) == 0 and queue.take() == {}

@@ -126,15 +126,15 @@ class FusedOutputs:
         written."""
         frames = np.arange(start, start + out.n_frames, dtype=np.int64)
         self._pending.put({"frame": frames} | {name: getattr(out, name) for name in _KEPT})
-        for chunk in self._pending.chunks(CHUNK):
-            self._write(chunk)
+        while len(self._pending) >= CHUNK:
+            self._write(self._pending.take(CHUNK))
 
     def add(self, frame: int, result: StepResult) -> None:
         """Queue one frame's result; a full chunk is written."""
         row = {name: np.asarray(getattr(result, name))[None] for name in _KEPT}
         self._pending.put({"frame": np.array([frame], dtype=np.int64)} | row)
-        for chunk in self._pending.chunks(CHUNK):
-            self._write(chunk)
+        while len(self._pending) >= CHUNK:
+            self._write(self._pending.take(CHUNK))
 
     def _write(self, chunk: dict[str, np.ndarray]) -> None:
         """One batch of the fused stream (and of the diagnostics) from a chunk of frames."""

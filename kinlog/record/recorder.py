@@ -298,8 +298,9 @@ class Recorder:
         queue, logged = RowQueue(), 0
         for block in self.session.run(self.options.methods, self.options.config, self.plan):
             queue.put(self._logged(block))
-            for chunk in queue.chunks(CHUNK_FRAMES):
-                logged += self._flush(chunk)
+            del block  # the fields not logged go now, not when the next block is fused
+            while len(queue) >= CHUNK_FRAMES:
+                logged += self._flush(queue.take(CHUNK_FRAMES))
         logged += self._flush(queue.take())
         self._log_mocap()
         return logged
@@ -339,8 +340,9 @@ class Recorder:
                       "t_ns": obs.t_ns, "positions": obs.positions, "valid": obs.valid,
                       "estimate": block.arrays[method].position}  # fmt: skip
             queue.put({name: values[rows] for name, values in arrays.items()})
-            for chunk in queue.chunks(CHUNK_FRAMES):
-                self._flush_body(body, chunk)
+            del block, arrays  # the fields not logged go now, not when the next block is fused
+            while len(queue) >= CHUNK_FRAMES:
+                self._flush_body(body, queue.take(CHUNK_FRAMES))
         self._flush_body(body, queue.take())
 
     def _flush_body(self, body: int, chunk: dict[str, np.ndarray]) -> None:

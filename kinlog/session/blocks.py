@@ -125,10 +125,6 @@ class RowQueue:
             return taken[0]
         return {k: np.concatenate([p[k] for p in taken]) for k in taken[0]}
 
-    def chunks(self, size: int) -> list[dict[str, np.ndarray]]:
-        """Every full chunk of ``size`` rows queued, taken out (the remainder stays)."""
-        return [self.take(size) for _ in range(self._rows // size)]
-
 
 
 def finite_xyz(points: np.ndarray) -> np.ndarray:

@@ -162,7 +162,12 @@ class Session:
                     f"{spec.file!r} not found in the session"
                 )
             with ArrowReader(path) as reader:
-                self._tables[name] = (reader.meta, reader.read_all())
+                batches = []
+                for batch in reader.batches():  # bounds-checked: each reads all its pages,
+                    batches.append(batch)  # which are handed back batch by batch, so opening
+                    reader.release_pages()  # a long file keeps one batch resident, not all
+                table = pa.Table.from_batches(batches, schema=reader.schema)
+                self._tables[name] = (reader.meta, table)
             self._readers.append(reader)
             if self._tables[name][0].skeleton.name != spec.skeleton:
                 raise KinlogError(

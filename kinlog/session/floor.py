@@ -131,6 +131,7 @@ def estimate_floor(session: Session) -> Floor | None:
         if state[view.spec.name] == "uncalibrated":
             continue
         positions, tracking = view.gather(plan.rows[s, pick])
+        session.release_pages()  # the sample touched pages all over the file
         ok = tracking == TRACKED
         hips = positions[:, list(base)].mean(axis=1)
         shoulders = positions[:, list(neck)].mean(axis=1)
