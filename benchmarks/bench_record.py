@@ -1,20 +1,32 @@
 """kinlog record end to end: a simulated 5-Kinect session with mocap, three methods, to .rrd.
 
-Simulates a 10-minute session (18,000 grid frames) and a 1-minute one, each in a child
+Simulates a 10-minute session (18,001 grid frames) and a 1-minute one, each in a child
 process, then records each in a fresh child (default, average and centre, diagnostics and
 errors against the mocap) and reports frames/s, peak memory (the child's VmHWM, and its
 peak anonymous memory, which leaves out the page cache of the memory-mapped session files)
-and file size; the baseline, run in the same child, is fusing the same three methods without Rerun,
-so the ratio says what logging adds (and, on a loaded machine, is the fair comparison:
-both legs run in the same child). Target here: 10 minutes under 30 s and 1 GB, its peak
-memory within 25 % of the 1-minute one; the recording layout of issue #16 (trust weights,
-capped noise and flags, truth on the grid, error means, focus-joint entities) within 15 % of
-the layout before it in file size and in that ratio. A second baseline, in the same child:
-reading the sources onto the grid alone plus sending the same chunks to Rerun alone; the
-target is record within 1.5x of those two together (``ratio_to_read_plus_send``). ``--json``
-also gives the uncompressed size per entity family (``sizes``), what each entity costs.
+and file size. Baselines, run in the same child: fusing the same three methods without Rerun
+(``Session.run``: ``ratio_to_fuse_only`` says what logging adds), and reading the sources onto
+the grid alone (``Session.blocks`` and the mocap truth) plus sending the recording's own
+chunks to Rerun alone (``ratio_to_read_plus_send``, target 1.5x). Each leg runs ``--repeat``
+times in its child and its fastest run counts (a loaded machine slows some runs, never speeds
+one up); the peak memory is the record legs'. Targets: 10 minutes under 30 s and 1 GB, peak
+memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed size per
+entity family (``sizes``), what each entity costs.
 
-    python benchmarks/bench_record.py [--minutes 10] [--json]
+Measured (2-core Intel Xeon, Python 3.11.7, load average about 3 from other jobs), back to
+back with the per-frame pipeline before (FrameGroup and StepResult per frame, issue #19):
+10 minutes recorded in 2.1 s (8,450 frames/s) against 4.9 s before; reading alone 0.41 s,
+sending alone 0.59 s, so 2.1x of the two (before: 4.9x of the same two; target 1.5x not met:
+fusing alone, 0.65 s with its reading, plus sending alone is already 1.24x, and building the
+Rerun columns of 44 entities a chunk, the truth, the mocap at its own rate and the setup add
+about 0.9 s). Peak RSS (anonymous): 1 minute 340 MB (183), 10 minutes 403 MB (244), 60
+minutes 434 MB (262), +27 % (+43 %) at 60 minutes; one probe (a single record) on the code
+before and now: 60 minutes 618 MB (324) -> 426 MB (271), 1 minute 378 MB (219) -> 350 MB
+(193). What still grows is O(frames) and not per block: the sync
+plan and the mocap index (about 28 MB at 60 minutes) and native memory of Rerun's writer;
+Python's own allocations stay flat from the first block to the last.
+
+    python benchmarks/bench_record.py [--minutes 10] [--repeat 3] [--json]
 """
 
 from __future__ import annotations

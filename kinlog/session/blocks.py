@@ -126,7 +126,6 @@ class RowQueue:
         return {k: np.concatenate([p[k] for p in taken]) for k in taken[0]}
 
 
-
 def finite_xyz(points: np.ndarray) -> np.ndarray:
     """(...) bool: the point (..., 3) has three finite coordinates; what
     ``np.isfinite(points).all(-1)`` says, an order of magnitude faster (numpy reduces a
