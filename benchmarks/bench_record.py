@@ -14,17 +14,17 @@ memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed s
 entity family (``sizes``), what each entity costs.
 
 Measured (2-core Intel Xeon, Python 3.11.7, load average about 3 from other jobs), back to
-back with the per-frame pipeline before (FrameGroup and StepResult per frame, issue #19):
-10 minutes recorded in 2.1 s (8,450 frames/s) against 4.9 s before; reading alone 0.41 s,
-sending alone 0.59 s, so 2.1x of the two (before: 4.9x of the same two; target 1.5x not met:
-fusing alone, 0.65 s with its reading, plus sending alone is already 1.24x, and building the
-Rerun columns of 44 entities a chunk, the truth, the mocap at its own rate and the setup add
-about 0.9 s). Peak RSS (anonymous): 1 minute 340 MB (183), 10 minutes 403 MB (244), 60
-minutes 434 MB (262), +27 % (+43 %) at 60 minutes; one probe (a single record) on the code
-before and now: 60 minutes 618 MB (324) -> 426 MB (271), 1 minute 378 MB (219) -> 350 MB
-(193). What still grows is O(frames) and not per block: the sync
-plan and the mocap index (about 28 MB at 60 minutes) and native memory of Rerun's writer;
-Python's own allocations stay flat from the first block to the last.
+back with the per-frame pipeline before (FrameGroup and StepResult per frame, issue #19),
+twice: 10 minutes recorded in 1.9-2.1 s (8,450-9,450 frames/s) against 4.9-5.6 s before;
+reading alone 0.41-0.43 s, sending alone 0.59 s, so 1.9-2.1x of the two (before: 4.9-5.5x
+of the same two). Target 1.5x not met: fusing alone (0.61-0.65 s with its reading) plus
+sending alone is already 1.2x, and building the Rerun columns of 64 entities a chunk, the
+truth, the mocap at its own rate and the setup add 0.7-0.9 s. Peak RSS (anonymous):
+1 minute 340 MB (183), 10 minutes 403 MB (244), 60 minutes 434 MB (262), +27 % (+43 %) at
+60 minutes; one probe (a single record) on the code before and now: 60 minutes 618 MB (324)
+-> 426 MB (271), 1 minute 378 MB (219) -> 350 MB (193). What still grows is O(frames), not
+per block: the sync plan and the mocap index (about 28 MB at 60 minutes) and native memory
+of Rerun's writer; Python's own allocations stay flat from the first block to the last.
 
     python benchmarks/bench_record.py [--minutes 10] [--repeat 3] [--json]
 """
