@@ -1,20 +1,32 @@
 """kinlog record end to end: a simulated 5-Kinect session with mocap, three methods, to .rrd.
 
-Simulates a 10-minute session (18,000 grid frames) and a 1-minute one, each in a child
+Simulates a 10-minute session (18,001 grid frames) and a 1-minute one, each in a child
 process, then records each in a fresh child (default, average and centre, diagnostics and
 errors against the mocap) and reports frames/s, peak memory (the child's VmHWM, and its
 peak anonymous memory, which leaves out the page cache of the memory-mapped session files)
-and file size; the baseline, run in the same child, is fusing the same three methods without Rerun,
-so the ratio says what logging adds (and, on a loaded machine, is the fair comparison:
-both legs run in the same child). Target here: 10 minutes under 30 s and 1 GB, its peak
-memory within 25 % of the 1-minute one; the recording layout of issue #16 (trust weights,
-capped noise and flags, truth on the grid, error means, focus-joint entities) within 15 % of
-the layout before it in file size and in that ratio. A second baseline, in the same child:
-reading the sources onto the grid alone plus sending the same chunks to Rerun alone; the
-target is record within 1.5x of those two together (``ratio_to_read_plus_send``). ``--json``
-also gives the uncompressed size per entity family (``sizes``), what each entity costs.
+and file size. Baselines, run in the same child: fusing the same three methods without Rerun
+(``Session.run``: ``ratio_to_fuse_only`` says what logging adds), and reading the sources onto
+the grid alone (``Session.blocks`` and the mocap truth) plus sending the recording's own
+chunks to Rerun alone (``ratio_to_read_plus_send``, target 1.5x). Each leg runs ``--repeat``
+times in its child and its fastest run counts (a loaded machine slows some runs, never speeds
+one up); the peak memory is the record legs'. Targets: 10 minutes under 30 s and 1 GB, peak
+memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed size per
+entity family (``sizes``), what each entity costs.
 
-    python benchmarks/bench_record.py [--minutes 10] [--json]
+Measured (2-core Intel Xeon, Python 3.11.7, load average about 3 from other jobs), back to
+back with the per-frame pipeline before (FrameGroup and StepResult per frame, issue #19),
+twice: 10 minutes recorded in 1.9-2.1 s (8,450-9,450 frames/s) against 4.9-5.6 s before;
+reading alone 0.41-0.43 s, sending alone 0.59 s, so 1.9-2.1x of the two (before: 4.9-5.5x
+of the same two). Target 1.5x not met: fusing alone (0.61-0.65 s with its reading) plus
+sending alone is already 1.2x, and building the Rerun columns of 64 entities a chunk, the
+truth, the mocap at its own rate and the setup add 0.7-0.9 s. Peak RSS (anonymous):
+1 minute 340 MB (183), 10 minutes 403 MB (244), 60 minutes 434 MB (262), +27 % (+43 %) at
+60 minutes; one probe (a single record) on the code before and now: 60 minutes 618 MB (324)
+-> 426 MB (271), 1 minute 378 MB (219) -> 350 MB (193). What still grows is O(frames), not
+per block: the sync plan and the mocap index (about 28 MB at 60 minutes) and native memory
+of Rerun's writer; Python's own allocations stay flat from the first block to the last.
+
+    python benchmarks/bench_record.py [--minutes 10] [--repeat 3] [--json]
 """
 
 from __future__ import annotations
@@ -47,39 +59,47 @@ from kinlog.evaluate.truth import mocap_truth
 from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
-session = open_session({path!r})
-start = time.perf_counter()
-plan = session.plan()
-for m in methods:
-    for _ in session.fuse(m, plan=plan):
+def best(leg):  # each leg {repeat} times in this child, its fastest run (a loaded machine
+    times = []  # slows some runs, never speeds one up)
+    for _ in range({repeat}):
+        start = time.perf_counter()
+        result = leg()
+        times.append(time.perf_counter() - start)
+    return min(times), result
+def fuse_only():
+    session = open_session({path!r})
+    for _ in session.run(methods, plan=session.plan()):
         pass
-fuse_s = time.perf_counter() - start
-session = open_session({path!r})
-start = time.perf_counter()
-summary = record_session(session, {rrd!r}, RecordOptions(methods=methods),
-                         truth=mocap_truth(session))
-record_s = time.perf_counter() - start
+def record():
+    session = open_session({path!r})
+    return record_session(session, {rrd!r}, RecordOptions(methods=methods),
+                          truth=mocap_truth(session))
+fuse_s, _ = best(fuse_only)
+record_s, summary = best(record)
 peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
 # the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
 # the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
 # first, sent to a new file)
-session = open_session({path!r})
-start = time.perf_counter()
-plan = session.plan()
-for _ in session.frames(plan):
-    pass
-truth = mocap_truth(session)
-truth(plan.grid.times())
-read_s = time.perf_counter() - start
+def read_only():
+    session = open_session({path!r})
+    plan = session.plan()
+    for _ in session.blocks(plan):
+        pass
+    mocap_truth(session)(plan.grid.times())
+read_s, _ = best(read_only)
 import rerun as rr
 import rerun.chunk as rrc
 chunks = list(rrc.RrdReader({rrd!r}).stream())
-rec = rr.RecordingStream("kinlog-bench")
-rec.save({rrd!r} + ".resent")
-start = time.perf_counter()
-rec.send_chunks(chunks)
-rec.flush(timeout_sec=120)
-send_s = time.perf_counter() - start
+sends = []
+for _ in range({repeat}):
+    rec = rr.RecordingStream("kinlog-bench")
+    rec.save({rrd!r} + ".resent")
+    start = time.perf_counter()
+    rec.send_chunks(chunks)
+    rec.flush(timeout_sec=120)
+    sends.append(time.perf_counter() - start)
+    rec.disconnect()
+send_s = min(sends)
 del chunks
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
                   "read_only_s": read_s, "send_only_s": send_s,
@@ -93,10 +113,11 @@ def child(code: str) -> str:
     return done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
 
 
-def measure(folder: Path, minutes: float) -> dict[str, float]:
+def measure(folder: Path, minutes: float, repeat: int) -> dict[str, float]:
     session = folder / f"session_{minutes:g}min"
     child(SIMULATE.format(path=str(session), seconds=minutes * 60))
-    out = json.loads(child(RECORD.format(path=str(session), rrd=str(folder / "r.rrd"))))
+    code = RECORD.format(path=str(session), rrd=str(folder / "r.rrd"), repeat=repeat)
+    out = json.loads(child(code))
     out["frames_per_s"] = out["frames"] / out["record_s"]
     out["ratio_to_fuse_only"] = out["record_s"] / out["fuse_only_s"]
     out["ratio_to_read_plus_send"] = out["record_s"] / (out["read_only_s"] + out["send_only_s"])
@@ -106,13 +127,16 @@ def measure(folder: Path, minutes: float) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="runs of each leg in its child; the fastest counts")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        long = measure(Path(tmp), args.minutes)
-        short = measure(Path(tmp), 1.0)
+        long = measure(Path(tmp), args.minutes, args.repeat)
+        short = measure(Path(tmp), 1.0, args.repeat)
     doc = {
         "machine": platform.machine(),
+        "repeat": args.repeat,
         "python": platform.python_version(),
         f"{args.minutes:g}min": long,
         "1min": short,

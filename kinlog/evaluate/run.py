@@ -10,15 +10,16 @@ from typing import Any
 
 import numpy as np
 
-from fusion import METHOD_NAMES, FusionConfig, StepResult
+from fusion import METHOD_NAMES, BlockResult, FusionConfig, StepResult
 from kinlog.errors import KinlogError
 from kinlog.evaluate.metrics import MethodMetrics, MethodTrace, json_number, mean_metrics
 from kinlog.evaluate.scoring import SCORING, Scoring
 from kinlog.evaluate.tables import _pct, format_cell, method_table, motion_table
 from kinlog.evaluate.truth import MAX_GAP_NS, Alignment, MocapTruth, RigidFit, mocap_truth
+from kinlog.session.blocks import finite_xyz
 from kinlog.session.calibration import calibration_error
 from kinlog.session.directory import CHUNK_FRAMES, Session
-from kinlog.session.sync import SyncPlan
+from kinlog.session.sync import SyncPlan, coverage_line
 
 PAPER_METHODS: tuple[str, ...] = (
     "default",
@@ -110,11 +111,12 @@ class SessionEvaluation:
         }
 
 
-def observed_joints(result: StepResult) -> np.ndarray:
-    """(J,) bool: the method had an observation of the joint in this frame (one of its sensors
-    has a noise, even an infinite one for a gated-out observation, or its combined measurement
-    is finite, as for the raw baselines, which report no noise)."""
-    return ~np.isnan(result.noise).all(axis=0) | np.isfinite(result.fused_measurement).all(-1)
+def observed_joints(result: StepResult | BlockResult) -> np.ndarray:
+    """(J,) bool, or (n, J) for a block: the method had an observation of the joint in this
+    frame (one of its sensors has a noise, even an infinite one for a gated-out observation,
+    or its combined measurement is finite, as for the raw baselines, which report no
+    noise)."""
+    return ~np.isnan(result.noise).all(axis=-2) | finite_xyz(result.fused_measurement)
 
 
 def fused_chunks(
@@ -127,13 +129,7 @@ def fused_chunks(
         yield (
             block.start,
             block.t_ns,
-            {
-                m: (
-                    block.stacked(m, "position"),
-                    np.stack([observed_joints(r) for r in results]),
-                )
-                for m, results in block.results.items()
-            },
+            {m: (out.position, observed_joints(out)) for m, out in block.arrays.items()},
         )
 
 
@@ -309,12 +305,9 @@ class Evaluation:
                 f"{format_cell(truth.overall.jitter_ms2)} m/s^2 and bone std "
                 f"{format_cell(truth.bone_std_cm, 3)} cm (the motion's and the mocap's share)"
             )
-            if s.coverage and s.coverage["span_frames"]:
-                c = s.coverage
-                notes.append(
-                    f"  - observed on {c['observed_frames']} of the {c['span_frames']} frames "
-                    f"of the {c['span']} span ({_pct(c['share'])})"
-                )
+            covered = coverage_line(s.coverage)
+            if covered:
+                notes.append(f"  - {covered}")
             if s.alignment is not None:
                 a = s.alignment
                 shift = ", ".join(f"{v:.4f}" for v in a.matrix[:3, 3])
