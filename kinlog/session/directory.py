@@ -256,7 +256,9 @@ class Session:
             if len(ts):
                 firsts.append(int(ts.min()))
                 lasts.append(int(ts.max()))
-        what = f"mocap {specs[0].name}" if self.manifest.mocap else "sources"
+        name = specs[0].name
+        what = ("sources" if not self.manifest.mocap
+                else "mocap" if name == "mocap" else f"mocap {name}")  # fmt: skip
         if not firsts:
             return {"span": what, "span_s": 0.0, "span_frames": 0, "observed_frames": 0,
                     "share": 0.0}  # fmt: skip
