@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fusion.config import FusionConfig
+from fusion.config import BONE_LENGTH_SOURCES, FusionConfig
 from fusion.errors import FusionError
 from fusion.frames import FrameGroup
 from fusion.geometry import SensorGeometry
@@ -250,7 +250,7 @@ class FilterState(NamedTuple):
     ``gated`` baseline's count of consecutive frames with nothing accepted, and what the
     adaptive rules learn: each joint's process noise and smoothed NIS, the frames in a row its
     sensors agreed among themselves but not with the prediction (track recovery) and the
-    running median of its bone to its parent (skeleton-aware coasting)."""
+    learned length of its bone to its parent (skeleton-aware coasting)."""
 
     position: np.ndarray
     """(J, 3) float64, m: the posterior between frames, the prediction within one."""
@@ -280,8 +280,12 @@ class FilterState(NamedTuple):
     """(J,) int64 frames in a row the joint's sensors agreed among themselves and none with the
     prediction (track recovery)."""
     bone_length: np.ndarray
-    """(J,) float64 running median of the distance to the parent joint, m (NaN until both
-    were fused in one frame, and for a root)."""
+    """(J,) float64 learned length of the bone to the parent joint, m: the robust running mean
+    of the sensors' own lengths or the running median of the fused ones
+    (``bone_length_source``); NaN until first measured, and for a root."""
+    bone_samples: np.ndarray
+    """(J,) int64 frames the bone to the parent was measured in (``bone_length_source =
+    "sensors"``: the n of the running mean's gain)."""
     mirrored: np.ndarray
     """(1,) int64 frames in a row the feet showed the body facing against the predicted torso
     (facing recovery)."""
@@ -304,6 +308,7 @@ class FilterState(NamedTuple):
             nis=np.ones(n_joints),
             disagreed=np.zeros(n_joints, dtype=np.int64),
             bone_length=np.full(n_joints, np.nan),
+            bone_samples=np.zeros(n_joints, dtype=np.int64),
             mirrored=np.zeros(1, dtype=np.int64),
         )
 
@@ -458,6 +463,16 @@ class KernelParams(NamedTuple):
     bone_constraint: bool
     """``bone_constraint`` with skeleton-aware coasting, in the proposed method."""
     bone_constraint_weight: float
+    bone_length_source: int
+    """``bone_length_source``: 0 ``sensors``, 1 ``fused``, 2 ``fused_median``."""
+    bone_length_min_gain: float
+    """1 / ``bone_length_memory_frames``."""
+    bone_length_clip_m: float
+    bone_length_warmup_frames: int
+    bone_projection: bool
+    """``bone_projection`` with skeleton-aware coasting, in the proposed method."""
+    bone_projection_feedback: bool
+    bone_projection_sweeps: int
     reference: int
     """The sensor ``centre`` and ``centre_kf`` follow."""
     raw_weighting: int
@@ -522,6 +537,13 @@ def kernel_params(
         bone_median_step_m=float(config.bone_median_step_m),
         bone_constraint=fusion_rules and config.skeleton_coasting and config.bone_constraint,
         bone_constraint_weight=float(config.bone_constraint_weight),
+        bone_length_source=BONE_LENGTH_SOURCES.index(config.bone_length_source),
+        bone_length_min_gain=1.0 / config.bone_length_memory_frames,
+        bone_length_clip_m=float(config.bone_length_clip_m),
+        bone_length_warmup_frames=int(config.bone_length_warmup_frames),
+        bone_projection=fusion_rules and config.skeleton_coasting and config.bone_projection,
+        bone_projection_feedback=bool(config.bone_projection_feedback),
+        bone_projection_sweeps=int(config.bone_projection_sweeps),
         reference=int(reference),
         raw_weighting=int(raw_weighting),
     )

@@ -16,6 +16,13 @@ from fusion.errors import FusionError
 MotionModel = Literal["constant_velocity", "position"]
 """Per-joint state model: ``constant_velocity`` ([p, v] per axis) or ``position`` (p only)."""
 
+BoneLengthSource = Literal["sensors", "fused", "fused_median"]
+"""Where skeleton-aware coasting learns each bone's length: ``sensors`` (a robust running mean
+of the sensors' own lengths), ``fused`` (a robust running mean of the fused measurements'
+lengths) or ``fused_median`` (their online median)."""
+BONE_LENGTH_SOURCES: tuple[BoneLengthSource, ...] = typing.get_args(BoneLengthSource)
+"""The values of `BoneLengthSource`, in the order the kernel numbers them."""
+
 
 @dataclass(frozen=True, slots=True)
 class FusionConfig:
@@ -254,10 +261,40 @@ class FusionConfig:
     0.3: with the decay the prediction moves at most v 0.1 s from where it was lost, and a
     limb turns around within about this."""
 
+    bone_length_source: BoneLengthSource = "sensors"
+    """What each bone's length L is learned from (docs/method.md "Bone lengths"). ``sensors``:
+    every frame, the mean over the sensors that track both its joints (tracking state 2, after
+    swap correction) of their own distance, folded into a robust running mean (gain
+    max(1 / n, 1 / ``bone_length_memory_frames``), the step clipped at ``bone_length_clip_m``
+    after ``bone_length_warmup_frames``): a body tracker fits a body model, so each sensor's
+    lengths are nearly constant. ``fused``: the online median of the fused measurements'
+    lengths (step ``bone_median_step_m``), which follows the fused lengths as the weights move
+    between two sensors that disagree: on the real dual Azure take its L itself varies by
+    0.57 cm (std), against 0.10 cm from the sensors."""
+
     bone_median_step_m: float = 0.002
-    """Step of the online (stochastic-approximation) median of a bone's length, m per frame in
-    which both its joints were fused: the estimate moves this far towards each new length. 2 mm:
-    it follows a 10 cm error in 50 frames (under 2 s) and jitters by about the step."""
+    """Step of the online (stochastic-approximation) median of a bone's length with
+    ``bone_length_source = "fused"``, m per frame in which both its joints were fused: the
+    estimate moves this far towards each new length. 2 mm: it follows a 10 cm error in 50
+    frames (under 2 s) and jitters by about the step."""
+
+    bone_length_memory_frames: float = 300.0
+    """With ``bone_length_source = "sensors"``, the number of frames the running mean of a bone's
+    length averages over once it has that many, frames (its gain is max(1 / n, 1 / this) at
+    the n-th sample). 300 (10 s at 30 Hz): a sensor's length jitters by about 0.5 cm, so the
+    estimate's own jitter is about 0.5 cm / sqrt(600) = 0.02 cm, and it still follows a
+    different body within half a minute."""
+
+    bone_length_clip_m: float = 0.03
+    """With ``bone_length_source = "sensors"``, the largest deviation of one frame's length from
+    the estimate that is counted in full, m (a larger one counts as this much: a Huber-type
+    robust mean). 3 cm: six times a tracked sensor's length jitter, while a mistracked limb is
+    off by 10 cm or more; one such frame moves L by at most 3 cm / 300 = 0.1 mm."""
+
+    bone_length_warmup_frames: int = 10
+    """With ``bone_length_source = "sensors"``, the first frames of a bone whose deviation is
+    not clipped, frames: the plain mean of the first lengths, so a bad first frame is averaged
+    out within these instead of dragged along at ``bone_length_clip_m`` a frame."""
 
     bone_constraint: bool = False
     """With skeleton-aware coasting, also pull every *observed* joint towards its learned bone
@@ -267,6 +304,26 @@ class FusionConfig:
 
     bone_constraint_weight: float = 0.5
     """Fraction of the way an observed joint is moved towards its bone length, in (0, 1]."""
+
+    bone_projection: bool = True
+    """With skeleton-aware coasting, project the fused skeleton onto its bone lengths after the
+    update, every frame (docs/method.md "Bone-length projection"; Simon & Chia's estimate
+    projection for equality constraints): each bone in turn, root to leaves, moves its two
+    joints along the bone to length L, in the metric of their posterior covariances, so a
+    joint moves in proportion to its position variance (a well-determined parent less than a
+    noisy child) and its velocity by pv / pp times that; ``bone_projection_sweeps`` such
+    sweeps, then one pass with the parents held, which leaves every bone at exactly L. On in
+    ``default``; off in ``paper``."""
+
+    bone_projection_feedback: bool = False
+    """With bone projection, whether the projected estimate replaces the filter's state (true)
+    or is only published, the filter running on unconstrained (false, Simon & Chia's estimate
+    projection). False in ``default``: see docs/method.md for what each gives."""
+
+    bone_projection_sweeps: int = 3
+    """Covariance-weighted sweeps over the bones before the final pass with the parents held,
+    >= 0. 3: the corrections of a joint's bones settle between parent and child (each sweep
+    undoes part of the last); 0 would put the whole correction on the children."""
 
     def __post_init__(self) -> None:
         for name, hint in _FIELD_TYPES.items():
@@ -364,10 +421,18 @@ _POSITIVE = (
     "coast_horizon_s",
     "bone_median_step_m",
     "bone_constraint_weight",
+    "bone_length_memory_frames",
+    "bone_length_clip_m",
 )
 
 
-_NON_NEGATIVE = ("depth_noise_a", "depth_noise_b", "confidence_weight_inferred")
+_NON_NEGATIVE = (
+    "depth_noise_a",
+    "depth_noise_b",
+    "confidence_weight_inferred",
+    "bone_projection_sweeps",
+    "bone_length_warmup_frames",
+)
 
 
 def _check_ranges(config: FusionConfig) -> None:
@@ -389,6 +454,8 @@ def _check_ranges(config: FusionConfig) -> None:
         raise FusionError("fusion config 'adaptive_q_smoothing' must be in (0, 1]")
     if config.adaptive_q_max_step < 1:
         raise FusionError("fusion config 'adaptive_q_max_step' must be >= 1")
+    if config.bone_length_memory_frames < 1:
+        raise FusionError("fusion config 'bone_length_memory_frames' must be >= 1")
     if config.adaptive_q_min > config.adaptive_q_max:
         raise FusionError("fusion config 'adaptive_q_min' must not exceed 'adaptive_q_max'")
     for name in _NON_NEGATIVE:
@@ -413,6 +480,7 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "adaptive_process_noise": True,
                 "track_recovery": True,
                 "skeleton_coasting": True,
+                "bone_projection": True,
             }
         ),
         "paper": MappingProxyType(
@@ -426,6 +494,7 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "adaptive_process_noise": False,
                 "track_recovery": False,
                 "skeleton_coasting": False,
+                "bone_projection": False,
             }
         ),
     }

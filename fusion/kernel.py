@@ -52,6 +52,7 @@ def equation(function: _Function) -> _Function:
 NAN = math.nan
 INFERRED = 1
 """The Kinect tracking state of an inferred joint; 0 is not tracked, 2 and above tracked."""
+TRACKED = 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,6 +223,91 @@ def learn_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> 
         state.bone_length[j] += cfg.bone_median_step_m
     elif length < state.bone_length[j]:
         state.bone_length[j] -= cfg.bone_median_step_m
+
+
+@equation
+def sensors_bone_length(
+    z: np.ndarray, observed: np.ndarray, tracking: np.ndarray, j: int, parent: int
+) -> float:
+    """The sensors' own length of joint ``j``'s bone this frame: the mean of |z_j - z_parent|
+    over the sensors that track both joints (state 2 and above; ``z``, ``observed`` and
+    ``tracking`` as relabelled), NaN without one."""
+    total = 0.0
+    count = 0
+    for s in range(observed.shape[0]):
+        if (
+            observed[s, j]
+            and observed[s, parent]
+            and tracking[s, j] >= TRACKED
+            and tracking[s, parent] >= TRACKED
+        ):
+            total += math.sqrt(squared_distance(z[s, j], z[s, parent]))
+            count += 1
+    return total / count if count > 0 else NAN
+
+
+@equation
+def average_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> None:
+    """The robust running mean of joint ``j``'s bone: at its n-th length l, L = l if n = 1,
+    else L += max(1 / n, 1 / memory) e, e = l - L, clipped to +-``bone_length_clip_m`` once n
+    exceeds ``bone_length_warmup_frames``."""
+    state.bone_samples[j] += 1
+    n = state.bone_samples[j]
+    if n == 1:
+        state.bone_length[j] = length
+        return
+    error = length - state.bone_length[j]
+    if n > cfg.bone_length_warmup_frames:
+        error = min(max(error, -cfg.bone_length_clip_m), cfg.bone_length_clip_m)
+    state.bone_length[j] += max(1.0 / n, cfg.bone_length_min_gain) * error
+
+
+@equation
+def project_bones(
+    position: np.ndarray, velocity: np.ndarray, pp: np.ndarray, pv: np.ndarray,
+    active: np.ndarray, bone_length: np.ndarray, rig: Rig, cfg: KernelParams,
+) -> None:  # fmt: skip
+    """Project the skeleton onto its bone lengths in place (docs/method.md "Bone-length
+    projection"): per bone, child c and parent p both ``active`` with a learned length L,
+    root to leaves, the estimate projection of Simon & Chia for the one constraint
+    |x_c - x_p| = L linearised at the estimate, in the metric P^-1 of the two joints'
+    (independent, per-axis isotropic) covariances: with d = x_c - x_p, r = |d| and the
+    correction e = (L / r - 1) d, the child moves by s e, the parent by -(1 - s) e,
+    s = pp_c / (pp_c + pp_p), and each one's velocity by pv / pp times its move (the
+    velocity rows of P D^T). ``bone_projection_sweeps`` sweeps, then one with s = 1 (the
+    parent held, as if certain), which leaves every bone at exactly L."""
+    n_joints = position.shape[0]
+    sweeps = cfg.bone_projection_sweeps
+    for sweep in range(sweeps + 1):
+        for i in range(n_joints):
+            c = rig.order[i]
+            p = rig.parent[c]
+            if p < 0 or not active[c] or not active[p] or not math.isfinite(bone_length[c]):
+                continue
+            dx = position[c, 0] - position[p, 0]
+            dy = position[c, 1] - position[p, 1]
+            dz = position[c, 2] - position[p, 2]
+            distance = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if distance == 0.0:
+                continue
+            scale = bone_length[c] / distance - 1.0
+            share = 1.0 if sweep == sweeps else pp[c] / (pp[c] + pp[p])
+            child, held = share * scale, (1.0 - share) * scale
+            position[c, 0] += child * dx
+            position[c, 1] += child * dy
+            position[c, 2] += child * dz
+            position[p, 0] -= held * dx
+            position[p, 1] -= held * dy
+            position[p, 2] -= held * dz
+            if cfg.constant_velocity:
+                child *= pv[c] / pp[c]
+                held *= pv[p] / pp[p]
+                velocity[c, 0] += child * dx
+                velocity[c, 1] += child * dy
+                velocity[c, 2] += child * dz
+                velocity[p, 0] -= held * dx
+                velocity[p, 1] -= held * dy
+                velocity[p, 2] -= held * dz
 
 
 @equation
@@ -557,7 +643,8 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
     relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,), the
-    weighted sum of a joint's observations (3,) and the observed facing (7,)."""
+    weighted sum of a joint's observations (3,), the observed facing (7,) and which joints
+    have an estimate to project (J,)."""
     return (
         np.empty((n_joints, 3)),
         np.empty((n_sensors, n_joints), dtype=np.bool_),
@@ -569,6 +656,7 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
         np.empty(3),
         np.empty(3),
         np.zeros(7),
+        np.empty(n_joints, dtype=np.bool_),
     )
 
 
@@ -585,9 +673,8 @@ def fusion_frame(
 ) -> None:
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
-    previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing = (
-        scratch
-    )
+    (previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing,
+     active) = scratch  # fmt: skip
     n_sensors, n_joints = observed.shape
     t_ns = frames.t_ns[k]
 
@@ -738,16 +825,21 @@ def fusion_frame(
         for i in range(n_joints):
             j = rig.order[i]
             parent = rig.parent[j]
-            out.bone_length[o, j] = NAN
-            if parent < 0:
-                pass
-            elif math.isfinite(out.fused_measurement[o, j, 0]) and math.isfinite(
-                out.fused_measurement[o, parent, 0]
-            ):
-                length = math.sqrt(
-                    squared_distance(out.fused_measurement[o, j], out.fused_measurement[o, parent])
-                )
-                learn_bone(state, j, length, cfg)
+            if parent >= 0:
+                if cfg.bone_length_source == 0:
+                    length = sensors_bone_length(z, observed, tracking, j, parent)
+                else:
+                    length = math.sqrt(
+                        squared_distance(
+                            out.fused_measurement[o, j], out.fused_measurement[o, parent]
+                        )
+                    )
+                if not math.isfinite(length):
+                    pass
+                elif cfg.bone_length_source == 2:
+                    learn_bone(state, j, length, cfg)
+                else:
+                    average_bone(state, j, length, cfg)
             out.bone_length[o, j] = state.bone_length[j]
             if not out.predicted[o, j]:
                 if cfg.bone_constraint and state.initialised[j]:
@@ -762,6 +854,21 @@ def fusion_frame(
                     out.position[o, j, a] = out.velocity[o, j, a] = NAN
                 out.position_variance[o, j] = out.velocity_variance[o, j] = NAN
                 out.position_velocity_covariance[o, j] = NAN
+        # 11. Bone-length projection of every joint with an estimate: into the filter state
+        # (feedback), or into the published estimate only.
+        if cfg.bone_projection:
+            for j in range(n_joints):
+                active[j] = math.isfinite(out.position[o, j, 0])
+            if cfg.bone_projection_feedback:
+                project_bones(state.position, state.velocity, state.pp, state.pv, active,
+                              state.bone_length, rig, cfg)  # fmt: skip
+                for j in range(n_joints):
+                    if active[j]:
+                        publish_estimate(state, j, out, o, cfg)
+            else:
+                project_bones(out.position[o], out.velocity[o], out.position_variance[o],
+                              out.position_velocity_covariance[o], active, state.bone_length,
+                              rig, cfg)  # fmt: skip
     else:
         for j in range(n_joints):
             out.bone_length[o, j] = NAN

@@ -67,6 +67,8 @@ class FilterpyReference:
         self._mirrored = 0
         """Frames in a row the feet showed a facing against the predicted torso's."""
         self._bone: list[float | None] = [None] * n_joints
+        self._bone_samples = [0] * n_joints
+        """Frames each bone's sensors' lengths were folded into its running mean."""
         self._parent: dict[int, int] = {}
         if geometry is not None:
             self._parent = {int(child): int(parent) for parent, child in geometry.bones}
@@ -118,30 +120,86 @@ class FilterpyReference:
             self._step_joint(joint, group, previous[joint], result)
         if self.config.skeleton_coasting:
             for joint in sorted(range(self.n_joints), key=self._depth):
-                self._coast(joint, group.t_ns, dt, result)
+                self._coast(joint, group, dt, result)
+            if self.config.bone_projection:
+                self._project(result)
         return result
+
+    def _project(self, result: StepResult) -> None:
+        """Bone-length projection (Simon & Chia's estimate projection), bone by bone root to
+        leaves over the joints with an estimate: for the constraint |x_c - x_p| = L
+        linearised at the estimate, D the 1 x 12 row u^T H on the stacked state [x_p; x_c]
+        (u the unit bone direction), x += P D^T (D P D^T)^-1 (L - |x_c - x_p|) with P the two
+        joints' block-diagonal covariance; the sweeps, then one pass with the parent's block
+        zeroed (held). Into the filters with feedback, else into copies published as the
+        estimate."""
+        config = self.config
+        stride = 2 if self._constant_velocity else 1
+        active = [bool(np.isfinite(result.position[j]).all()) for j in range(self.n_joints)]
+        feedback = config.bone_projection_feedback
+        states = [kf.x if feedback else kf.x.copy() for kf in self.filters]
+        dim = self.filters[0].dim_x
+        order = sorted(
+            (j for j in range(self.n_joints) if j in self._parent), key=self._depth
+        )
+        for sweep in range(config.bone_projection_sweeps + 1):
+            for child in order:
+                parent = self._parent[child]
+                bone = self._bone[child]
+                if bone is None or not (active[child] and active[parent]):
+                    continue
+                offset = states[child][0::stride, 0] - states[parent][0::stride, 0]
+                distance = float(np.linalg.norm(offset))
+                if distance == 0:
+                    continue
+                u = offset / distance
+                D = np.zeros((1, 2 * dim))
+                D[0, 0:dim:stride] = -u
+                D[0, dim::stride] = u
+                P = np.zeros((2 * dim, 2 * dim))
+                if sweep < config.bone_projection_sweeps:
+                    P[:dim, :dim] = self.filters[parent].P
+                P[dim:, dim:] = self.filters[child].P
+                gain = P @ D.T / (D @ P @ D.T).item()
+                step = gain[:, 0] * (bone - distance)
+                states[parent][:, 0] += step[:dim]
+                states[child][:, 0] += step[dim:]
+        for joint in range(self.n_joints):
+            if active[joint]:
+                x = states[joint].ravel()
+                result.position[joint] = x[0::stride]
+                if self._constant_velocity:
+                    result.velocity[joint] = x[1::2]
 
     def _depth(self, joint: int) -> int:
         """How many bones lie between ``joint`` and its root."""
         parent = self._parent.get(joint)
         return 0 if parent is None else 1 + self._depth(parent)
 
-    def _coast(self, joint: int, t_ns: int, dt: float, result: StepResult) -> None:
-        """Skeleton-aware coasting of one joint: learn its bone's median when it and its
-        parent were both fused; an unobserved one decays its velocity, D = diag(1, f) per axis
-        on x and P, is put at the bone length from its parent, and is dropped past the
-        horizon."""
+    def _coast(self, joint: int, group: FrameGroup, dt: float, result: StepResult) -> None:
+        """Skeleton-aware coasting of one joint: learn its bone's length (``sensors``: the
+        sensors' own lengths in ``group``, relabelled; else the fused measurements'); an
+        unobserved one decays its velocity, D = diag(1, f) per axis on x and P, is put at the
+        bone length from its parent, and is dropped past the horizon."""
+        t_ns = group.t_ns
         parent = self._parent.get(joint)
-        if parent is not None:
+        source = self.config.bone_length_source
+        length = None
+        if parent is not None and source == "sensors":
+            length = self._sensors_length(joint, parent, group)
+        elif parent is not None:
             z, zp = result.fused_measurement[joint], result.fused_measurement[parent]
             if np.isfinite(z).all() and np.isfinite(zp).all():
                 length = float(np.linalg.norm(z - zp))
-                bone = self._bone[joint]
-                step = self.config.bone_median_step_m
-                if bone is None:
-                    self._bone[joint] = length
-                else:
-                    self._bone[joint] = bone + step * float(np.sign(length - bone))
+        if length is not None and source == "fused_median":
+            bone = self._bone[joint]
+            step = self.config.bone_median_step_m
+            if bone is None:
+                self._bone[joint] = length
+            else:
+                self._bone[joint] = bone + step * float(np.sign(length - bone))
+        elif length is not None:
+            self._average_bone(joint, length)
         bone = self._bone[joint]
         result.bone_length[joint] = math.nan if bone is None else bone
         kf = self.filters[joint]
@@ -172,6 +230,35 @@ class FilterpyReference:
                 "position_velocity_covariance",
             ):  # fmt: skip
                 getattr(result, name)[joint] = math.nan
+
+    def _sensors_length(self, joint: int, parent: int, group: FrameGroup) -> float | None:
+        """The mean over the sensors that track both joints (state 2) of their distance, or
+        None without such a sensor."""
+        lengths = []
+        for sensor in range(self.n_sensors):
+            zj = self._observed_z(group, sensor, joint)
+            zp = self._observed_z(group, sensor, parent)
+            states = group.tracking_state[sensor, [joint, parent]]
+            if zj is not None and zp is not None and int(states.min()) >= 2:
+                lengths.append(float(np.linalg.norm(zj - zp)))
+        return float(np.mean(lengths)) if lengths else None
+
+    def _average_bone(self, joint: int, length: float) -> None:
+        """The robust running mean of the bone's length: the first as it is, then
+        L += g (l - L), g = max(1 / n, 1 / memory) at the n-th length, l - L clipped to the
+        clip radius after the warm-up frames."""
+        config = self.config
+        self._bone_samples[joint] += 1
+        n = self._bone_samples[joint]
+        bone = self._bone[joint]
+        if bone is None:
+            self._bone[joint] = length
+            return
+        deviation = length - bone
+        if n > config.bone_length_warmup_frames:
+            clip = config.bone_length_clip_m
+            deviation = float(np.clip(deviation, -clip, clip))
+        self._bone[joint] = bone + max(1 / n, 1 / config.bone_length_memory_frames) * deviation
 
     def _fresh(self, joint: int, t_ns: int) -> bool:
         """The joint was observed within reinit_after_s: its prediction can be scored against."""
