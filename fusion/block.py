@@ -280,12 +280,16 @@ class FilterState(NamedTuple):
     """(J,) int64 frames in a row the joint's sensors agreed among themselves and none with the
     prediction (track recovery)."""
     bone_length: np.ndarray
-    """(J,) float64 learned length of the bone to the parent joint, m: the robust running mean
-    of the sensors' own lengths or the running median of the fused ones
-    (``bone_length_source``); NaN until first measured, and for a root."""
+    """(J,) float64 learned length L of the bone to the parent joint, m (docs/method.md "Bone
+    lengths", ``bone_length_source``); NaN until first measured, and for a root."""
+    bone_mean: np.ndarray
+    """(J,) float64 robust running mean m of the bone's measured lengths, m (NaN before the
+    first; not with ``fused_median``)."""
+    bone_spread: np.ndarray
+    """(J,) float64 running mean v of the squared deviations of the lengths from m, m^2: the
+    noise that the learned length L = sqrt(m^2 - 2 v) is corrected for."""
     bone_samples: np.ndarray
-    """(J,) int64 frames the bone to the parent was measured in (``bone_length_source =
-    "sensors"``: the n of the running mean's gain)."""
+    """(J,) int64 frames the bone was measured in (n, of the running means' gains)."""
     mirrored: np.ndarray
     """(1,) int64 frames in a row the feet showed the body facing against the predicted torso
     (facing recovery)."""
@@ -308,6 +312,8 @@ class FilterState(NamedTuple):
             nis=np.ones(n_joints),
             disagreed=np.zeros(n_joints, dtype=np.int64),
             bone_length=np.full(n_joints, np.nan),
+            bone_mean=np.full(n_joints, np.nan),
+            bone_spread=np.zeros(n_joints),
             bone_samples=np.zeros(n_joints, dtype=np.int64),
             mirrored=np.zeros(1, dtype=np.int64),
         )

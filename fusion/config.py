@@ -285,7 +285,7 @@ class FusionConfig:
     estimate's own jitter is about 0.5 cm / sqrt(600) = 0.02 cm, and it still follows a
     different body within half a minute."""
 
-    bone_length_clip_m: float = 0.03
+    bone_length_clip_m: float = 0.1
     """With ``bone_length_source = "sensors"``, the largest deviation of one frame's length from
     the estimate that is counted in full, m (a larger one counts as this much: a Huber-type
     robust mean). 3 cm: six times a tracked sensor's length jitter, while a mistracked limb is
@@ -320,7 +320,7 @@ class FusionConfig:
     or is only published, the filter running on unconstrained (false, Simon & Chia's estimate
     projection). False in ``default``: see docs/method.md for what each gives."""
 
-    bone_projection_sweeps: int = 3
+    bone_projection_sweeps: int = 2
     """Covariance-weighted sweeps over the bones before the final pass with the parents held,
     >= 0. 3: the corrections of a joint's bones settle between parent and child (each sweep
     undoes part of the last); 0 would put the whole correction on the children."""

@@ -226,73 +226,132 @@ def learn_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> 
 
 
 @equation
-def sensors_bone_length(
-    z: np.ndarray, observed: np.ndarray, tracking: np.ndarray, j: int, parent: int
-) -> float:
-    """The sensors' own length of joint ``j``'s bone this frame: the mean of |z_j - z_parent|
-    over the sensors that track both joints (state 2 and above; ``z``, ``observed`` and
-    ``tracking`` as relabelled), NaN without one."""
-    total = 0.0
-    count = 0
-    for s in range(observed.shape[0]):
-        if (
-            observed[s, j]
-            and observed[s, parent]
-            and tracking[s, j] >= TRACKED
-            and tracking[s, parent] >= TRACKED
-        ):
-            total += math.sqrt(squared_distance(z[s, j], z[s, parent]))
-            count += 1
-    return total / count if count > 0 else NAN
-
-
-@equation
-def average_bone(state: FilterState, j: int, length: float, cfg: KernelParams) -> None:
-    """The robust running mean of joint ``j``'s bone: at its n-th length l, L = l if n = 1,
-    else L += max(1 / n, 1 / memory) e, e = l - L, clipped to +-``bone_length_clip_m`` once n
-    exceeds ``bone_length_warmup_frames``."""
+def fold_bone(
+    state: FilterState, j: int, count: int, total: float, deviation: float, squares: float,
+    cfg: KernelParams,
+) -> None:  # fmt: skip
+    """Fold one frame's ``count`` lengths l of joint ``j``'s bone into its learned length: their
+    ``total``, and the sums of their deviations e = l - m from the running mean m and of e^2
+    (each e clipped to +-``bone_length_clip_m`` past the warm-up; see `learn_bone_lengths`).
+    At the bone's n-th frame: m = total / count at n = 1, else m += max(1 / n, 1 / memory)
+    mean(e); the spread v = 0 at n = 1, else v += max(1 / (n - 1), 1 / memory)
+    (mean(e^2) - v); the length L = sqrt(max(m^2 - 2 v, m^2 / 4)). Why: noise n on the two
+    joints lengthens a bone on average, E|d + n|^2 = L^2 + E|n|^2, and with isotropic noise
+    E|n|^2 is three times the variance of the length itself, so L^2 = E l^2 - 3 var(l) =
+    m^2 - 2 v (a small-noise approximation, kept from shortening the mean by over half)."""
     state.bone_samples[j] += 1
     n = state.bone_samples[j]
     if n == 1:
-        state.bone_length[j] = length
-        return
-    error = length - state.bone_length[j]
-    if n > cfg.bone_length_warmup_frames:
-        error = min(max(error, -cfg.bone_length_clip_m), cfg.bone_length_clip_m)
-    state.bone_length[j] += max(1.0 / n, cfg.bone_length_min_gain) * error
+        state.bone_mean[j] = total / count
+        state.bone_spread[j] = 0.0
+    else:
+        state.bone_mean[j] += max(1.0 / n, cfg.bone_length_min_gain) * (deviation / count)
+        gain = max(1.0 / (n - 1), cfg.bone_length_min_gain)
+        state.bone_spread[j] += gain * (squares / count - state.bone_spread[j])
+    m = state.bone_mean[j]
+    state.bone_length[j] = math.sqrt(max(m * m - 2.0 * state.bone_spread[j], 0.25 * m * m))
+
+
+@equation
+def learn_bone_lengths(
+    state: FilterState, rig: Rig, z: np.ndarray, observed: np.ndarray, tracking: np.ndarray,
+    fused: np.ndarray, cfg: KernelParams,
+) -> None:  # fmt: skip
+    """This frame's lengths of every bone into its learned length (docs/method.md "Bone
+    lengths"), one call per frame. ``sensors``: |z_j - z_parent| of every sensor that tracks
+    both joints (state 2 and above; ``z``, ``observed`` and ``tracking`` as relabelled),
+    ``fused``: the fused measurements' distance (``fused`` (J, 3), NaN where unseen), each
+    into `fold_bone` with its deviation e = l - m from the running mean m (none before the
+    first frame), clipped to +-``bone_length_clip_m`` once the bone has
+    ``bone_length_warmup_frames`` frames; ``fused_median``: that distance into the online
+    median (`learn_bone`)."""
+    clip = cfg.bone_length_clip_m
+    for j in range(rig.parent.shape[0]):
+        parent = rig.parent[j]
+        if parent < 0:
+            continue
+        known = state.bone_samples[j] > 0
+        clipped = state.bone_samples[j] >= cfg.bone_length_warmup_frames
+        mean = state.bone_mean[j]
+        count = 0
+        total = deviation = squares = 0.0
+        for s in range(observed.shape[0] if cfg.bone_length_source == 0 else 1):
+            if cfg.bone_length_source == 0:
+                if not (
+                    observed[s, j]
+                    and observed[s, parent]
+                    and tracking[s, j] >= TRACKED
+                    and tracking[s, parent] >= TRACKED
+                ):
+                    continue
+                length = math.sqrt(squared_distance(z[s, j], z[s, parent]))
+            else:
+                length = math.sqrt(squared_distance(fused[j], fused[parent]))
+                if not math.isfinite(length):
+                    continue
+                if cfg.bone_length_source == 2:
+                    learn_bone(state, j, length, cfg)
+                    continue
+            count += 1
+            total += length
+            if known:
+                e = length - mean
+                if clipped:
+                    e = min(max(e, -clip), clip)
+                deviation += e
+                squares += e * e
+        if count > 0:
+            fold_bone(state, j, count, total, deviation, squares, cfg)
 
 
 @equation
 def project_bones(
     position: np.ndarray, velocity: np.ndarray, pp: np.ndarray, pv: np.ndarray,
-    active: np.ndarray, bone_length: np.ndarray, rig: Rig, cfg: KernelParams,
+    active: np.ndarray, bone_length: np.ndarray, share: np.ndarray, gain: np.ndarray,
+    chain: np.ndarray, rig: Rig, cfg: KernelParams,
 ) -> None:  # fmt: skip
     """Project the skeleton onto its bone lengths in place (docs/method.md "Bone-length
     projection"): per bone, child c and parent p both ``active`` with a learned length L,
     root to leaves, the estimate projection of Simon & Chia for the one constraint
-    |x_c - x_p| = L linearised at the estimate, in the metric P^-1 of the two joints'
+    |x_c - x_p|^2 = L^2 linearised at the estimate, in the metric P^-1 of the two joints'
     (independent, per-axis isotropic) covariances: with d = x_c - x_p, r = |d| and the
-    correction e = (L / r - 1) d, the child moves by s e, the parent by -(1 - s) e,
-    s = pp_c / (pp_c + pp_p), and each one's velocity by pv / pp times its move (the
-    velocity rows of P D^T). ``bone_projection_sweeps`` sweeps, then one with s = 1 (the
-    parent held, as if certain), which leaves every bone at exactly L."""
+    correction e = (L^2 - r^2) / (2 r^2) d, the child moves by s e, the parent by
+    -(1 - s) e, s = pp_c / (pp_c + pp_p), and each one's velocity by pv / pp times its move
+    (the velocity rows of P D^T). ``bone_projection_sweeps`` such sweeps, then one with the
+    parent held (s = 1) and the exact e = (L / r - 1) d, which leaves every bone at exactly
+    L. ``share``, ``gain`` and ``chain`` (J,) are scratch, filled once per frame (P is left
+    as it is): the projected bones in order (their child joints) with their s, and pv / pp
+    of each joint."""
     n_joints = position.shape[0]
+    for c in range(n_joints):
+        gain[c] = pv[c] / pp[c] if cfg.constant_velocity and active[c] else 0.0
+    n_bones = 0
+    for i in range(n_joints):
+        c = rig.order[i]
+        p = rig.parent[c]
+        if p >= 0 and active[c] and active[p] and math.isfinite(bone_length[c]):
+            share[n_bones] = pp[c] / (pp[c] + pp[p])
+            chain[n_bones] = c
+            n_bones += 1
     sweeps = cfg.bone_projection_sweeps
     for sweep in range(sweeps + 1):
-        for i in range(n_joints):
-            c = rig.order[i]
+        for b in range(n_bones):
+            c = chain[b]
             p = rig.parent[c]
-            if p < 0 or not active[c] or not active[p] or not math.isfinite(bone_length[c]):
-                continue
             dx = position[c, 0] - position[p, 0]
             dy = position[c, 1] - position[p, 1]
             dz = position[c, 2] - position[p, 2]
-            distance = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if distance == 0.0:
+            squared = dx * dx + dy * dy + dz * dz
+            if squared == 0.0:
                 continue
-            scale = bone_length[c] / distance - 1.0
-            share = 1.0 if sweep == sweeps else pp[c] / (pp[c] + pp[p])
-            child, held = share * scale, (1.0 - share) * scale
+            length = bone_length[c]
+            if sweep == sweeps:
+                s = 1.0
+                scale = length / math.sqrt(squared) - 1.0
+            else:
+                s = share[b]
+                scale = (length * length - squared) / (2.0 * squared)
+            child, held = s * scale, (1.0 - s) * scale
             position[c, 0] += child * dx
             position[c, 1] += child * dy
             position[c, 2] += child * dz
@@ -300,8 +359,8 @@ def project_bones(
             position[p, 1] -= held * dy
             position[p, 2] -= held * dz
             if cfg.constant_velocity:
-                child *= pv[c] / pp[c]
-                held *= pv[p] / pp[p]
+                child *= gain[c]
+                held *= gain[p]
                 velocity[c, 0] += child * dx
                 velocity[c, 1] += child * dy
                 velocity[c, 2] += child * dz
@@ -643,8 +702,9 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
     relabelled positions (S, J, 3), tracking states (S, J), the consensus mean (3,), the
-    weighted sum of a joint's observations (3,), the observed facing (7,) and which joints
-    have an estimate to project (J,)."""
+    weighted sum of a joint's observations (3,), the observed facing (7,), which joints have
+    an estimate to project (J,) and the bone projection's shares and velocity gains (J,),
+    (J,)."""
     return (
         np.empty((n_joints, 3)),
         np.empty((n_sensors, n_joints), dtype=np.bool_),
@@ -657,6 +717,9 @@ def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
         np.empty(3),
         np.zeros(7),
         np.empty(n_joints, dtype=np.bool_),
+        np.empty(n_joints),
+        np.empty(n_joints),
+        np.empty(n_joints, dtype=np.int64),
     )
 
 
@@ -674,7 +737,7 @@ def fusion_frame(
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
     discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
     (previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing,
-     active) = scratch  # fmt: skip
+     active, share, gain, chain) = scratch  # fmt: skip
     n_sensors, n_joints = observed.shape
     t_ns = frames.t_ns[k]
 
@@ -822,24 +885,10 @@ def fusion_frame(
     # 10. Skeleton-aware coasting, parents first: learn the bones of the joints fused now,
     # keep the unobserved ones to the body, and drop those past the horizon.
     if cfg.skeleton_coasting:
+        learn_bone_lengths(state, rig, z, observed, tracking, out.fused_measurement[o], cfg)
         for i in range(n_joints):
             j = rig.order[i]
             parent = rig.parent[j]
-            if parent >= 0:
-                if cfg.bone_length_source == 0:
-                    length = sensors_bone_length(z, observed, tracking, j, parent)
-                else:
-                    length = math.sqrt(
-                        squared_distance(
-                            out.fused_measurement[o, j], out.fused_measurement[o, parent]
-                        )
-                    )
-                if not math.isfinite(length):
-                    pass
-                elif cfg.bone_length_source == 2:
-                    learn_bone(state, j, length, cfg)
-                else:
-                    average_bone(state, j, length, cfg)
             out.bone_length[o, j] = state.bone_length[j]
             if not out.predicted[o, j]:
                 if cfg.bone_constraint and state.initialised[j]:
@@ -861,14 +910,14 @@ def fusion_frame(
                 active[j] = math.isfinite(out.position[o, j, 0])
             if cfg.bone_projection_feedback:
                 project_bones(state.position, state.velocity, state.pp, state.pv, active,
-                              state.bone_length, rig, cfg)  # fmt: skip
+                              state.bone_length, share, gain, chain, rig, cfg)  # fmt: skip
                 for j in range(n_joints):
                     if active[j]:
                         publish_estimate(state, j, out, o, cfg)
             else:
                 project_bones(out.position[o], out.velocity[o], out.position_variance[o],
                               out.position_velocity_covariance[o], active, state.bone_length,
-                              rig, cfg)  # fmt: skip
+                              share, gain, chain, rig, cfg)  # fmt: skip
     else:
         for j in range(n_joints):
             out.bone_length[o, j] = NAN
@@ -1169,7 +1218,33 @@ def run_gated(
 
 
 # ---------------------------------------------------------------------------------------------
-# Rauch-Tung-Striebel smoothing (docs/method.md "RTS smoothing").
+# Rauch-Tung-Striebel smoothing (docs/method.md "RTS smoothing"), and the bone-length
+# projection of the smoothed track.
+
+
+@njit(cache=True)
+def project_track(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    pp: np.ndarray,
+    pv: np.ndarray,
+    bone_length: np.ndarray,
+    rig: tuple[np.ndarray, ...],
+    cfg: tuple[Any, ...],
+) -> None:
+    """`project_bones` on every frame of a track in place: position, velocity (K, J, 3), pp,
+    pv (K, J) and the learned bone lengths of each frame (K, J); a joint takes part where its
+    position is finite. ``rig`` and ``cfg`` are the `Rig` and `KernelParams` as tuples."""
+    named_rig, params = Rig(*rig), KernelParams(*cfg)
+    n_joints = pp.shape[1]
+    active = np.empty(n_joints, dtype=np.bool_)
+    share, gain = np.empty(n_joints), np.empty(n_joints)
+    chain = np.empty(n_joints, dtype=np.int64)
+    for k in range(pp.shape[0]):
+        for j in range(n_joints):
+            active[j] = math.isfinite(position[k, j, 0])
+        project_bones(position[k], velocity[k], pp[k], pv[k], active, bone_length[k], share,
+                      gain, chain, named_rig, params)  # fmt: skip
 
 
 @njit(cache=True)

@@ -68,7 +68,9 @@ class FilterpyReference:
         """Frames in a row the feet showed a facing against the predicted torso's."""
         self._bone: list[float | None] = [None] * n_joints
         self._bone_samples = [0] * n_joints
-        """Frames each bone's sensors' lengths were folded into its running mean."""
+        """Frames each bone's lengths were folded into its running mean."""
+        self._bone_moments = [(math.nan, 0.0)] * n_joints
+        """Each bone's running mean of its lengths and of their squared deviations."""
         self._parent: dict[int, int] = {}
         if geometry is not None:
             self._parent = {int(child): int(parent) for parent, child in geometry.bones}
@@ -126,44 +128,18 @@ class FilterpyReference:
         return result
 
     def _project(self, result: StepResult) -> None:
-        """Bone-length projection (Simon & Chia's estimate projection), bone by bone root to
-        leaves over the joints with an estimate: for the constraint |x_c - x_p| = L
-        linearised at the estimate, D the 1 x 12 row u^T H on the stacked state [x_p; x_c]
-        (u the unit bone direction), x += P D^T (D P D^T)^-1 (L - |x_c - x_p|) with P the two
-        joints' block-diagonal covariance; the sweeps, then one pass with the parent's block
-        zeroed (held). Into the filters with feedback, else into copies published as the
-        estimate."""
-        config = self.config
+        """Bone-length projection of the joints with an estimate (`project_estimates`): into
+        the filters with feedback, else into copies published as the estimate."""
         stride = 2 if self._constant_velocity else 1
         active = [bool(np.isfinite(result.position[j]).all()) for j in range(self.n_joints)]
-        feedback = config.bone_projection_feedback
+        feedback = self.config.bone_projection_feedback
         states = [kf.x if feedback else kf.x.copy() for kf in self.filters]
-        dim = self.filters[0].dim_x
-        order = sorted(
-            (j for j in range(self.n_joints) if j in self._parent), key=self._depth
-        )
-        for sweep in range(config.bone_projection_sweeps + 1):
-            for child in order:
-                parent = self._parent[child]
-                bone = self._bone[child]
-                if bone is None or not (active[child] and active[parent]):
-                    continue
-                offset = states[child][0::stride, 0] - states[parent][0::stride, 0]
-                distance = float(np.linalg.norm(offset))
-                if distance == 0:
-                    continue
-                u = offset / distance
-                D = np.zeros((1, 2 * dim))
-                D[0, 0:dim:stride] = -u
-                D[0, dim::stride] = u
-                P = np.zeros((2 * dim, 2 * dim))
-                if sweep < config.bone_projection_sweeps:
-                    P[:dim, :dim] = self.filters[parent].P
-                P[dim:, dim:] = self.filters[child].P
-                gain = P @ D.T / (D @ P @ D.T).item()
-                step = gain[:, 0] * (bone - distance)
-                states[parent][:, 0] += step[:dim]
-                states[child][:, 0] += step[dim:]
+        order = sorted(sorted(self._parent), key=self._depth)  # by depth, then index
+        lengths = {j: bone for j, bone in enumerate(self._bone) if bone is not None}
+        project_estimates(
+            states, [kf.P for kf in self.filters], [(j, self._parent[j]) for j in order],
+            lengths, active, self.config.bone_projection_sweeps, stride,
+        )  # fmt: skip
         for joint in range(self.n_joints):
             if active[joint]:
                 x = states[joint].ravel()
@@ -184,22 +160,22 @@ class FilterpyReference:
         t_ns = group.t_ns
         parent = self._parent.get(joint)
         source = self.config.bone_length_source
-        length = None
+        lengths: list[float] = []
         if parent is not None and source == "sensors":
-            length = self._sensors_length(joint, parent, group)
+            lengths = self._sensors_lengths(joint, parent, group)
         elif parent is not None:
             z, zp = result.fused_measurement[joint], result.fused_measurement[parent]
             if np.isfinite(z).all() and np.isfinite(zp).all():
-                length = float(np.linalg.norm(z - zp))
-        if length is not None and source == "fused_median":
+                lengths = [float(np.linalg.norm(z - zp))]
+        if lengths and source == "fused_median":
             bone = self._bone[joint]
             step = self.config.bone_median_step_m
             if bone is None:
-                self._bone[joint] = length
+                self._bone[joint] = lengths[0]
             else:
-                self._bone[joint] = bone + step * float(np.sign(length - bone))
-        elif length is not None:
-            self._average_bone(joint, length)
+                self._bone[joint] = bone + step * float(np.sign(lengths[0] - bone))
+        elif lengths:
+            self._average_bone(joint, lengths)
         bone = self._bone[joint]
         result.bone_length[joint] = math.nan if bone is None else bone
         kf = self.filters[joint]
@@ -231,9 +207,8 @@ class FilterpyReference:
             ):  # fmt: skip
                 getattr(result, name)[joint] = math.nan
 
-    def _sensors_length(self, joint: int, parent: int, group: FrameGroup) -> float | None:
-        """The mean over the sensors that track both joints (state 2) of their distance, or
-        None without such a sensor."""
+    def _sensors_lengths(self, joint: int, parent: int, group: FrameGroup) -> list[float]:
+        """The distance of the two joints in every sensor that tracks both (state 2)."""
         lengths = []
         for sensor in range(self.n_sensors):
             zj = self._observed_z(group, sensor, joint)
@@ -241,24 +216,30 @@ class FilterpyReference:
             states = group.tracking_state[sensor, [joint, parent]]
             if zj is not None and zp is not None and int(states.min()) >= 2:
                 lengths.append(float(np.linalg.norm(zj - zp)))
-        return float(np.mean(lengths)) if lengths else None
+        return lengths
 
-    def _average_bone(self, joint: int, length: float) -> None:
-        """The robust running mean of the bone's length: the first as it is, then
-        L += g (l - L), g = max(1 / n, 1 / memory) at the n-th length, l - L clipped to the
-        clip radius after the warm-up frames."""
+    def _average_bone(self, joint: int, lengths: list[float]) -> None:
+        """The bone's running mean m and spread v of this frame's ``lengths``, and its
+        noise-corrected length: at the first frame m = mean(l), v = 0; then with the
+        deviations e = l - m (clipped to the clip radius past the warm-up)
+        m += max(1 / n, 1 / memory) mean(e) and v += max(1 / (n - 1), 1 / memory)
+        (mean(e^2) - v); L^2 = m^2 - 2 v, at least (m / 2)^2."""
         config = self.config
-        self._bone_samples[joint] += 1
-        n = self._bone_samples[joint]
-        bone = self._bone[joint]
-        if bone is None:
-            self._bone[joint] = length
-            return
-        deviation = length - bone
-        if n > config.bone_length_warmup_frames:
-            clip = config.bone_length_clip_m
-            deviation = float(np.clip(deviation, -clip, clip))
-        self._bone[joint] = bone + max(1 / n, 1 / config.bone_length_memory_frames) * deviation
+        samples = self._bone_samples[joint]
+        self._bone_samples[joint] = n = samples + 1
+        memory = config.bone_length_memory_frames
+        if samples == 0:
+            mean, spread = float(np.mean(lengths)), 0.0
+        else:
+            mean, spread = self._bone_moments[joint]
+            deviations = np.array(lengths) - mean
+            if samples >= config.bone_length_warmup_frames:
+                clip = config.bone_length_clip_m
+                deviations = np.clip(deviations, -clip, clip)
+            mean += max(1 / n, 1 / memory) * float(np.mean(deviations))
+            spread += max(1 / (n - 1), 1 / memory) * (float(np.mean(deviations**2)) - spread)
+        self._bone_moments[joint] = (mean, spread)
+        self._bone[joint] = math.sqrt(max(mean**2 - 2 * spread, mean**2 / 4))
 
     def _fresh(self, joint: int, t_ns: int) -> bool:
         """The joint was observed within reinit_after_s: its prediction can be scored against."""
@@ -574,6 +555,50 @@ class FilterpyReference:
         else:
             result.position[joint] = x
             result.position_variance[joint] = kf.P[0, 0]
+
+
+def project_estimates(
+    states: list[np.ndarray],
+    covariances: list[np.ndarray],
+    bones: list[tuple[int, int]],
+    lengths: dict[int, float],
+    active: list[bool],
+    sweeps: int,
+    stride: int,
+) -> None:
+    """Simon & Chia's estimate projection onto the bone lengths, in place: per joint its state
+    ``states[j]`` (filterpy's column x, positions every ``stride``-th entry) and covariance P;
+    ``bones`` the (child, parent) pairs root to leaves; a bone acts when both its joints are
+    ``active`` and its child has a length in ``lengths``. For each bone in turn the constraint
+    g(x) = 0 linearised at the estimate, D its 1 x 2n Jacobian on the stacked state
+    [x_parent; x_child] and P the two joints' block-diagonal covariance:
+    x -= P D^T (D P D^T)^-1 g(x). ``sweeps`` sweeps with g = |x_c - x_p|^2 - L^2, then one
+    with g = |x_c - x_p| - L and the parent's block zeroed (held), which puts the child at
+    L exactly."""
+    dim = states[0].shape[0]
+    for sweep in range(sweeps + 1):
+        held = sweep == sweeps
+        for child, parent in bones:
+            if child not in lengths or not (active[child] and active[parent]):
+                continue
+            bone = lengths[child]
+            offset = states[child][0::stride, 0] - states[parent][0::stride, 0]
+            distance = float(np.linalg.norm(offset))
+            if distance == 0:
+                continue
+            direction = offset / distance if held else 2 * offset  # dg/dx_c
+            D = np.zeros((1, 2 * dim))
+            D[0, 0:dim:stride] = -direction
+            D[0, dim::stride] = direction
+            P = np.zeros((2 * dim, 2 * dim))
+            if not held:
+                P[:dim, :dim] = covariances[parent]
+            P[dim:, dim:] = covariances[child]
+            gain = P @ D.T / (D @ P @ D.T).item()
+            residual = bone - distance if held else bone**2 - distance**2
+            step = gain[:, 0] * residual
+            states[parent][:, 0] += step[:dim]
+            states[child][:, 0] += step[dim:]
 
 
 def _empty_result(t_ns: int, dt: float, n_sensors: int, n_joints: int) -> StepResult:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fusion.block import BlockResult, FrameBlock, History
+from fusion.block import BlockResult, FrameBlock, History, KernelParams, Rig
 from fusion.config import FusionConfig
 from fusion.errors import FusionError
 from fusion.frames import FrameGroup
@@ -67,6 +67,7 @@ _KEPT = (
     "velocity_variance",
     "reinitialised",
     "process_noise",
+    "bone_length",
 )
 """The fields of a result the backward pass needs."""
 
@@ -98,8 +99,11 @@ class ForwardHistory:
             self._chunks[name].append(getattr(block, name).copy())
         self._length += block.n_frames
 
-    def smooth(self) -> SmoothedTrack:
-        """The RTS-smoothed estimate of every frame recorded so far."""
+    def smooth(self, projection: tuple[Rig, KernelParams] | None = None) -> SmoothedTrack:
+        """The RTS-smoothed estimate of every frame recorded so far; with ``projection``, the
+        forward filter's rig and constants, and their bone projection on, each smoothed frame
+        projected onto the bone lengths the filter had learned by then (smoothing each joint on
+        its own would undo the rigidity the forward estimates had)."""
         if not self._length:
             raise FusionError("nothing recorded to smooth")
         kept = {name: np.concatenate(chunks) for name, chunks in self._chunks.items()}
@@ -115,6 +119,13 @@ class ForwardHistory:
         )
         constant_velocity = self.config.motion_model == "constant_velocity"
         compiled_kernel("rts_smooth")(history, constant_velocity)
+        if projection is not None and projection[1].bone_projection:
+            rig, params = projection
+            compiled_kernel("project_track")(
+                history.position, history.velocity, history.pp, history.pv,
+                np.ascontiguousarray(kept["bone_length"], dtype=np.float64), tuple(rig),
+                tuple(params),
+            )  # fmt: skip
         return SmoothedTrack(
             t_ns=kept["t_ns"].astype(np.int64),
             position=history.position,
@@ -151,5 +162,6 @@ class SmoothedFusion:
         return results
 
     def finish(self) -> SmoothedTrack:
-        """The smoothed estimate of every frame stepped so far."""
-        return self.history.smooth()
+        """The smoothed estimate of every frame stepped so far (projected onto the bone
+        lengths when the forward filter projects its own)."""
+        return self.history.smooth((self.forward.rig, self.forward.params))

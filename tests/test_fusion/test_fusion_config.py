@@ -20,6 +20,15 @@ def test_presets_follow_the_method_table():
     assert FusionConfig.preset("paper") == paper and FusionConfig() == default
 
 
+def test_presets_set_the_bone_projection():
+    paper, default = PRESETS["paper"], PRESETS["default"]
+    assert default.bone_projection and not paper.bone_projection
+    assert not default.bone_projection_feedback
+    assert (default.bone_length_source, default.bone_projection_sweeps) == ("sensors", 2)
+    assert (default.bone_length_memory_frames, default.bone_length_clip_m) == (300.0, 0.1)
+    assert default.bone_length_warmup_frames == 10
+
+
 def test_presets_set_swap_correction_and_adaptive_theta():
     paper, default = PRESETS["paper"], PRESETS["default"]
     assert default.swap_correction and default.adaptive_theta
@@ -90,6 +99,8 @@ def test_from_dict_refuses_unknown_keys():
         ("gated_reinit_frames", 2.5),
         ("gated_reinit_frames", True),
         ("swap_correction", 1),
+        ("bone_length_source", "median"),
+        ("bone_projection_sweeps", 1.5),
     ],
 )
 def test_from_dict_refuses_wrong_types(key, value):
@@ -119,6 +130,10 @@ def test_from_dict_refuses_a_non_mapping():
         ("depth_noise_b", -1e-3),
         ("adaptive_theta_k", 0.0),
         ("gated_q_accel", 0.0),
+        ("bone_projection_sweeps", -1),
+        ("bone_length_warmup_frames", -1),
+        ("bone_length_clip_m", 0.0),
+        ("bone_length_memory_frames", 0.5),
     ],
 )
 def test_values_out_of_range_are_refused(key, value):

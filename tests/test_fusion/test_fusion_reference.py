@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from fusion_builders import LEFT_RIGHT, RigScene, Scene, nudge_off_threshold
+from fusion_builders import BONES, LEFT_RIGHT, RigScene, Scene, nudge_off_threshold
 
 from fusion import FusionConfig, FusionStep, StepResult
 from fusion.reference import FilterpyReference
@@ -119,19 +119,51 @@ RIG_CONFIGS = {
 }
 
 
-@pytest.mark.parametrize("constraint", [False, True])
+BONE_CONFIGS = {
+    "projected": FusionConfig.preset("default"),
+    "pulled_and_projected": dataclasses.replace(
+        FusionConfig.preset("default"), bone_constraint=True
+    ),
+    "pulled_only": dataclasses.replace(
+        FusionConfig.preset("default"), bone_constraint=True, bone_projection=False
+    ),
+    "fed_back": dataclasses.replace(FusionConfig.preset("default"), bone_projection_feedback=True),
+    "fused_lengths": dataclasses.replace(
+        FusionConfig.preset("default"), bone_length_source="fused", bone_projection_sweeps=4
+    ),
+    "median_lengths": dataclasses.replace(
+        FusionConfig.preset("default"), bone_length_source="fused_median", bone_projection_sweeps=0
+    ),
+    # the position model: no velocity to project; a short warm-up, a tight clip
+    "position_model": dataclasses.replace(
+        FusionConfig.preset("paper"),
+        skeleton_coasting=True,
+        bone_projection=True,
+        bone_length_warmup_frames=2,
+        bone_length_clip_m=0.02,
+        bone_length_memory_frames=20.0,
+    ),
+}
+
+
 @pytest.mark.parametrize("seed", [4, 5])
-def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed, constraint):
+@pytest.mark.parametrize("name", sorted(BONE_CONFIGS))
+def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed, name):
     """Skeleton-aware coasting with the rig's bones: both wrists drop out of every
-    sensor, within and past the horizon; the bone medians, the decayed velocities, the
-    positions put at bone length and the dropped estimates match the reference, and so do the
-    observed joints pulled half-way to their bone length with the bone-length constraint."""
-    config = dataclasses.replace(FusionConfig.preset("default"), bone_constraint=constraint)
+    sensor, within and past the horizon; the learned bone lengths (from the sensors' own
+    lengths, the fused ones, or their median), the decayed velocities, the positions put at
+    bone length, the dropped estimates, the observed joints pulled half-way to their bone
+    length (the bone-length constraint) and the skeleton projected onto its bone lengths, into
+    the output or fed back, match the reference. Physical checks beside: a predicted joint
+    lies at its bone length from its parent, and with the projection so does every joint
+    with an estimate."""
+    config = BONE_CONFIGS[name]
     scene = RigScene(seed, hide_limbs=True)
     n_sensors, n_joints = scene.geometry.sensor_positions.shape[0], 15
     engine = FusionStep(config, n_sensors, n_joints, scene.geometry)
     reference = FilterpyReference(config, n_sensors, n_joints, scene.geometry)
-    placed = dropped = 0
+    placed = dropped = projected = 0
+    lengths = set()
     for frame, group in enumerate(scene.frames(90)):
         expected = reference.step(group)
         result = engine.step(group)
@@ -144,7 +176,19 @@ def test_engine_matches_filterpy_reference_coasting_on_the_bones(seed, constrain
             elif np.isnan(result.fused_measurement[joint]).all():  # unseen past the horizon
                 assert np.isnan(result.position[joint]).all()
                 dropped += 1
+        lengths.add(float(result.bone_length[11]))
+        if config.bone_projection:
+            parents, children = BONES.T
+            distance = np.linalg.norm(result.position[children] - result.position[parents], axis=1)
+            both = np.isfinite(distance) & np.isfinite(result.bone_length[children])
+            np.testing.assert_allclose(
+                distance[both], result.bone_length[children][both], rtol=1e-9
+            )
+            projected += int(both.sum())
     assert placed > 10 and dropped > 10, (placed, dropped)
+    assert len(lengths) > 20  # the knee's bone length was learned all along
+    if config.bone_projection:
+        assert projected > 90 * 10
 
 
 @pytest.mark.parametrize("seed", [4, 5])
