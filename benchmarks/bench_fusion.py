@@ -5,8 +5,9 @@ Everything runs in this process on the same generated recording: a 25-joint Kine
 standing 3 m from the centre of 5 sensors on a half circle (the paper's rig), turning about, its
 limbs swinging, so that sensors behind it report mirrored left/right limbs, as a Kinect does.
 Every method gets the rig's geometry (with the skeleton's bones and feet), so swap correction,
-the adaptive vote threshold, restart facing, adaptive process noise, track recovery and
-skeleton-aware coasting all run (with ``default``; ``paper`` has them off). The recording has
+the adaptive vote threshold, restart facing, adaptive process noise, track recovery,
+skeleton-aware coasting with the bone lengths learned from the sensors, and the bone-length
+projection all run (with ``default``; ``paper`` has them off). The recording has
 what real ones have: joints resting and swinging fast (so consensus scoring runs), noise
 growing with depth, outliers, 10 % dropouts (NaN, invalid), inferred joints, and frames skipped
 now and then. Every intermediate is

@@ -262,45 +262,52 @@ class FusionConfig:
     limb turns around within about this."""
 
     bone_length_source: BoneLengthSource = "sensors"
-    """What each bone's length L is learned from (docs/method.md "Bone lengths"). ``sensors``:
-    every frame, the mean over the sensors that track both its joints (tracking state 2, after
-    swap correction) of their own distance, folded into a robust running mean (gain
-    max(1 / n, 1 / ``bone_length_memory_frames``), the step clipped at ``bone_length_clip_m``
-    after ``bone_length_warmup_frames``): a body tracker fits a body model, so each sensor's
-    lengths are nearly constant. ``fused``: the online median of the fused measurements'
-    lengths (step ``bone_median_step_m``), which follows the fused lengths as the weights move
-    between two sensors that disagree: on the real dual Azure take its L itself varies by
-    0.57 cm (std), against 0.10 cm from the sensors."""
+    """What each bone's length L is learned from (docs/method.md "Bone lengths"), and so what
+    coasting and the bone projection keep it at. ``sensors``: every frame, the distance of its
+    two joints in each sensor that tracks both (state 2, after swap correction), each
+    sensor's own skeleton, which a body tracker fitting a body model keeps nearly rigid;
+    ``fused``: the distance of the two fused measurements; both into a running mean corrected
+    for the spread of the lengths (``bone_length_memory_frames``, ``bone_length_clip_m``,
+    ``bone_length_warmup_frames``). ``fused_median``: the online median of the fused
+    lengths, step ``bone_median_step_m`` (coasting's rule before the projection).
+    ``sensors`` in ``default``: on the real dual Azure take the fused lengths mix the two
+    sensors' fits (the fused hand 1 cm longer than either sensor's), so the projected bones
+    vary by 0.10 cm (std, mean over bones) from ``sensors``, 0.13 cm from ``fused`` (three
+    hand bones above the steadier sensor's own) and 0.57 cm from ``fused_median``, whose L
+    wanders with the fused lengths; on the simulations (issue #18's set) the mean error is
+    1.51 cm with ``sensors``, 1.49 cm with ``fused`` and 1.58 cm with ``fused_median``,
+    against 1.61 cm without projection."""
 
     bone_median_step_m: float = 0.002
     """Step of the online (stochastic-approximation) median of a bone's length with
-    ``bone_length_source = "fused"``, m per frame in which both its joints were fused: the
-    estimate moves this far towards each new length. 2 mm: it follows a 10 cm error in 50
+    ``bone_length_source = "fused_median"``, m per frame in which both its joints were fused:
+    the estimate moves this far towards each new length. 2 mm: it follows a 10 cm error in 50
     frames (under 2 s) and jitters by about the step."""
 
     bone_length_memory_frames: float = 300.0
-    """With ``bone_length_source = "sensors"``, the number of frames the running mean of a bone's
-    length averages over once it has that many, frames (its gain is max(1 / n, 1 / this) at
-    the n-th sample). 300 (10 s at 30 Hz): a sensor's length jitters by about 0.5 cm, so the
-    estimate's own jitter is about 0.5 cm / sqrt(600) = 0.02 cm, and it still follows a
+    """Frames the running mean of a bone's length (and of its spread) averages over once it has
+    that many, >= 1 (``sensors`` and ``fused``): at the n-th frame the gain is
+    max(1 / n, 1 / this). 300 (10 s at 30 Hz): a sensor's length jitters by about 0.5 cm, so
+    the estimate's own jitter is about 0.5 cm / sqrt(600) = 0.02 cm, and it follows a
     different body within half a minute."""
 
     bone_length_clip_m: float = 0.1
-    """With ``bone_length_source = "sensors"``, the largest deviation of one frame's length from
-    the estimate that is counted in full, m (a larger one counts as this much: a Huber-type
-    robust mean). 3 cm: six times a tracked sensor's length jitter, while a mistracked limb is
-    off by 10 cm or more; one such frame moves L by at most 3 cm / 300 = 0.1 mm."""
+    """Largest deviation of one length from the running mean that counts in full, m (a larger
+    one counts as this much, in the mean and in the spread: a Huber-type robust mean). 0.1 m:
+    a mistracked limb is off by more, while the simulated Kinect's lengths scatter by 2-3 cm
+    (noise and slow bias on both joints), which a clip at 3 cm under-counted: the spread
+    correction fell short and the mean error rose from 1.50 to 1.52 cm."""
 
     bone_length_warmup_frames: int = 10
-    """With ``bone_length_source = "sensors"``, the first frames of a bone whose deviation is
-    not clipped, frames: the plain mean of the first lengths, so a bad first frame is averaged
-    out within these instead of dragged along at ``bone_length_clip_m`` a frame."""
+    """First frames of a bone whose deviations are not clipped, frames: the plain mean of the
+    first lengths, so a bad first frame is averaged out instead of dragged along at
+    ``bone_length_clip_m`` a frame."""
 
     bone_constraint: bool = False
     """With skeleton-aware coasting, also pull every *observed* joint towards its learned bone
     length from its parent after its update (docs/method.md "Bone-length constraint"), a
-    fraction ``bone_constraint_weight`` of the way. Off in ``default`` unless it pays (see
-    there); off in ``paper``."""
+    fraction ``bone_constraint_weight`` of the way: the mean only, the parent never moves.
+    Superseded by ``bone_projection``; off in every preset."""
 
     bone_constraint_weight: float = 0.5
     """Fraction of the way an observed joint is moved towards its bone length, in (0, 1]."""
@@ -309,21 +316,29 @@ class FusionConfig:
     """With skeleton-aware coasting, project the fused skeleton onto its bone lengths after the
     update, every frame (docs/method.md "Bone-length projection"; Simon & Chia's estimate
     projection for equality constraints): each bone in turn, root to leaves, moves its two
-    joints along the bone to length L, in the metric of their posterior covariances, so a
-    joint moves in proportion to its position variance (a well-determined parent less than a
+    joints along the bone towards length L, in the metric of their posterior covariances, so
+    each moves in proportion to its position variance (a well-determined parent less than a
     noisy child) and its velocity by pv / pp times that; ``bone_projection_sweeps`` such
-    sweeps, then one pass with the parents held, which leaves every bone at exactly L. On in
-    ``default``; off in ``paper``."""
+    sweeps, then one pass with the parents held, which leaves every bone at exactly L. The
+    smoothed track (``smoothed``) is projected the same way after smoothing. On in
+    ``default`` (on the real dual Azure take the fused bones' length std falls from 0.61 to
+    0.10 cm, below either sensor's 0.52 and 0.50 cm, bone by bone; on the simulations the
+    mean error from 1.61 to 1.51 cm); off in ``paper``."""
 
     bone_projection_feedback: bool = False
     """With bone projection, whether the projected estimate replaces the filter's state (true)
-    or is only published, the filter running on unconstrained (false, Simon & Chia's estimate
-    projection). False in ``default``: see docs/method.md for what each gives."""
+    or is only published while the filter runs on unconstrained (false: Simon & Chia's
+    estimate projection, the innovations and the adaptive q as without it). False in
+    ``default``: the two give the same rigidity and error (1.52 against 1.52 cm on the
+    simulations, jitter 4.33 against 4.36 m/s^2 on the real take), and the smoothed track
+    of the projected output is better (1.43 against 1.44 cm)."""
 
     bone_projection_sweeps: int = 2
     """Covariance-weighted sweeps over the bones before the final pass with the parents held,
-    >= 0. 3: the corrections of a joint's bones settle between parent and child (each sweep
-    undoes part of the last); 0 would put the whole correction on the children."""
+    >= 0. Each is a Newton step on |d|^2 = L^2 per bone, and the corrections of the bones that
+    meet at a joint settle between them over the sweeps. 2: mean simulated error 1.51 cm,
+    against 1.53 (1), 1.50 (3), 1.50 (10) and 1.69 (0: the whole correction on the
+    children); each sweep costs about 3 % of the kernel's frames/s."""
 
     def __post_init__(self) -> None:
         for name, hint in _FIELD_TYPES.items():

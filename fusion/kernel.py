@@ -735,7 +735,8 @@ def fusion_frame(
     scratch: tuple[np.ndarray, ...],
 ) -> None:
     """One frame of the proposed method: predict, swap correction, likelihood noise, vote,
-    discontinuity, consensus, inferred gain, fuse, update (docs/method.md, in that order)."""
+    discontinuity, consensus, inferred gain, fuse, update, then skeleton-aware coasting and
+    the bone-length projection (docs/method.md, in that order)."""
     (previous, reported, observed, fresh, moved, z, tracking, consensus, weighted_sum, facing,
      active, share, gain, chain) = scratch  # fmt: skip
     n_sensors, n_joints = observed.shape

@@ -78,7 +78,8 @@ class StepResult:
     within ``coast_horizon_s`` of its last observation (skeleton-aware coasting; past the
     horizon the estimate is NaN). Without coasting: any estimate without an observation."""
     bone_length: np.ndarray
-    """(J,) running median of the joint's distance to its parent, m (skeleton-aware coasting;
+    """(J,) learned length of the bone from the joint's parent, m (skeleton-aware coasting,
+    ``bone_length_source``; what coasting and the bone-length projection keep the joint at;
     NaN for a root, before it is learned, and without coasting)."""
     mirror_recovered: np.ndarray
     """(J,) bool: facing recovery exchanged this (paired) joint's state with its mirror's at
