@@ -320,10 +320,11 @@ class FusionConfig:
     each moves in proportion to its position variance (a well-determined parent less than a
     noisy child) and its velocity by pv / pp times that; ``bone_projection_sweeps`` such
     sweeps, then one pass with the parents held, which leaves every bone at exactly L. The
-    smoothed track (``smoothed``) is projected the same way after smoothing. On in
-    ``default`` (on the real dual Azure take the fused bones' length std falls from 0.61 to
-    0.10 cm, below either sensor's 0.52 and 0.50 cm, bone by bone; on the simulations the
-    mean error from 1.61 to 1.51 cm); off in ``paper``."""
+    smoothed track (``smoothed``) is projected the same way after smoothing. On by default,
+    so in ``default`` (on the real dual Azure take the fused bones' length std falls from 0.61
+    to 0.10 cm, below either sensor's 0.52 and 0.50 cm, bone by bone; on the simulations the
+    mean error from 1.61 to 1.51 cm); it acts only with skeleton-aware coasting, so never in
+    ``paper``. Not a preset switch: a config turns it off for ``default`` too."""
 
     bone_projection_feedback: bool = False
     """With bone projection, whether the projected estimate replaces the filter's state (true)
@@ -495,7 +496,6 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "adaptive_process_noise": True,
                 "track_recovery": True,
                 "skeleton_coasting": True,
-                "bone_projection": True,
             }
         ),
         "paper": MappingProxyType(
@@ -509,7 +509,6 @@ PRESET_SWITCHES: Mapping[str, Mapping[str, Any]] = MappingProxyType(
                 "adaptive_process_noise": False,
                 "track_recovery": False,
                 "skeleton_coasting": False,
-                "bone_projection": False,
             }
         ),
     }

@@ -42,9 +42,12 @@ def test_a_010_session_fuses_like_its_own_fused_file(
     """0.1.0 fused both Kinects of an identity-transform session; now an identity transform is
     a placeholder (an uncalibrated sensor, left out with a warning). Marked as given
     extrinsics, the old session fuses exactly as 0.1.0 did, at 0.1.0's fixed q_accel = 1
-    (q is adaptive now; pinning its bounds there gives the old filter back, and the other
-    new rules do not act on this clean take)."""
-    fixed_q = FusionConfig(adaptive_q_start=1.0, adaptive_q_min=1.0, adaptive_q_max=1.0)
+    and without the bone-length projection (q is adaptive now; pinning its bounds there
+    gives the old filter back; the projection acts on every frame, so it is switched off;
+    the other new rules do not act on this clean take)."""
+    fixed_q = FusionConfig(
+        adaptive_q_start=1.0, adaptive_q_min=1.0, adaptive_q_max=1.0, bone_projection=False
+    )
     with ArrowReader(OLD / "fused.arrow") as reader:
         before = positions_array(reader.read_all())
     alone = kinlog.open_session(old_session).fuse("default", fixed_q)

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fusion import PRESETS, FusionConfig, FusionError
+from fusion.block import kernel_params
 
 
 def test_presets_follow_the_method_table():
@@ -20,9 +21,12 @@ def test_presets_follow_the_method_table():
     assert FusionConfig.preset("paper") == paper and FusionConfig() == default
 
 
-def test_presets_set_the_bone_projection():
+def test_the_bone_projection_acts_in_default_only_and_a_config_can_turn_it_off():
     paper, default = PRESETS["paper"], PRESETS["default"]
-    assert default.bone_projection and not paper.bone_projection
+    assert kernel_params(default, fusion_rules=True).bone_projection
+    assert not kernel_params(paper, fusion_rules=True).bone_projection  # no coasting there
+    off = FusionConfig(bone_projection=False)
+    assert not kernel_params(off.with_preset("default"), fusion_rules=True).bone_projection
     assert not default.bone_projection_feedback
     assert (default.bone_length_source, default.bone_projection_sweeps) == ("sensors", 2)
     assert (default.bone_length_memory_frames, default.bone_length_clip_m) == (300.0, 0.1)
