@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import kinlog
 from converters.skeletons import AZURE_KINECT
 from fusion import FrameBlock
 from kinlog.evaluate.metrics import second_difference
@@ -75,9 +76,9 @@ def test_the_fused_skeleton_is_more_rigid_and_smoother_than_either_sensors(
     state 2 fused, and also counting 1 predicted): its length's std below either sensor's
     own (tracked frames); the fused jitter below either sensor's."""
     times, positions, tracked, _ = sensor_frames(session)
-    results = [r for block in session.run("default") for r in block.results["default"]]
-    fused = np.stack([r.position for r in results])
-    state = np.stack([fused_tracking(r) for r in results])
+    stream = kinlog.open_session(session.directory).fuse("default")  # what `fuse` writes
+    fused, state = stream.position, stream.tracking_state
+    np.testing.assert_array_equal(stream.t_ns, times)
     own = np.stack([bone_std_cm(positions[:, s], tracked[:, s]) for s in range(2)])
     assert (state == 2).mean() > 0.95  # nearly every joint fused, so the test covers them
     for usable in (state == 2, state >= 1):
