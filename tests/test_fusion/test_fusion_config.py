@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fusion import PRESETS, FusionConfig, FusionError
+from fusion.block import kernel_params
 
 
 def test_presets_follow_the_method_table():
@@ -18,6 +19,18 @@ def test_presets_follow_the_method_table():
     assert not paper.consensus_scoring and default.consensus_scoring
     assert (paper.inferred_gain, default.inferred_gain) == (1.0, 4.0)
     assert FusionConfig.preset("paper") == paper and FusionConfig() == default
+
+
+def test_the_bone_projection_acts_in_default_only_and_a_config_can_turn_it_off():
+    paper, default = PRESETS["paper"], PRESETS["default"]
+    assert kernel_params(default, fusion_rules=True).bone_projection
+    assert not kernel_params(paper, fusion_rules=True).bone_projection  # no coasting there
+    off = FusionConfig(bone_projection=False)
+    assert not kernel_params(off.with_preset("default"), fusion_rules=True).bone_projection
+    assert not default.bone_projection_feedback
+    assert (default.bone_length_source, default.bone_projection_sweeps) == ("sensors", 2)
+    assert (default.bone_length_memory_frames, default.bone_length_clip_m) == (300.0, 0.1)
+    assert default.bone_length_warmup_frames == 10
 
 
 def test_presets_set_swap_correction_and_adaptive_theta():
@@ -90,6 +103,8 @@ def test_from_dict_refuses_unknown_keys():
         ("gated_reinit_frames", 2.5),
         ("gated_reinit_frames", True),
         ("swap_correction", 1),
+        ("bone_length_source", "median"),
+        ("bone_projection_sweeps", 1.5),
     ],
 )
 def test_from_dict_refuses_wrong_types(key, value):
@@ -119,6 +134,10 @@ def test_from_dict_refuses_a_non_mapping():
         ("depth_noise_b", -1e-3),
         ("adaptive_theta_k", 0.0),
         ("gated_q_accel", 0.0),
+        ("bone_projection_sweeps", -1),
+        ("bone_length_warmup_frames", -1),
+        ("bone_length_clip_m", 0.0),
+        ("bone_length_memory_frames", 0.5),
     ],
 )
 def test_values_out_of_range_are_refused(key, value):
