@@ -100,7 +100,7 @@ def test_joints_only_predicted_stay_near_their_bone_length(session: Session) -> 
         group.valid[:, BLANKED] = False
         group.positions[:, BLANKED] = np.nan
     out = session.method("default").run_block(FrameBlock.from_groups(groups))
-    state = np.stack([fused_tracking(out.frame(k)) for k in range(out.n_frames)])
+    state = fused_tracking(out.position, out.fused_measurement)
     parents, children = BONES.T
     lengths = np.linalg.norm(out.position[:, children] - out.position[:, parents], axis=-1)
     fused = (state[:, children] == 2) & (state[:, parents] == 2)
