@@ -308,20 +308,21 @@ def test_uncalibrated_paths_say_so(tmp_path: Path) -> None:
 
 
 def test_calibration_refuses_too_few_inlier_frames_without_aborting(tmp_path: Path) -> None:
-    """Sensor b sees the subject (rotated and shifted); sensor c has 13 frames. c is refused
-    with its reason, b calibrated, exit 0; then --json keeps b's fit unless --force."""
+    """Sensor b sees the subject (rotated and shifted); sensor c has 6 frames (under
+    ``min_frames``, 8). c is refused with its reason, b calibrated, exit 0; then --json keeps
+    b's fit unless --force."""
     motion = wave_motion(300, seed=9)
     rot = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
     seen = (motion.positions - np.array([1.5, 0.0, 1.0])) @ rot
     write_kinect_csv(tmp_path / "a.csv", motion)
     write_kinect_csv(tmp_path / "b.csv", replace(motion, positions=seen))
-    write_kinect_csv(tmp_path / "c.csv", replace(motion, positions=seen), frames=list(range(13)))
+    write_kinect_csv(tmp_path / "c.csv", replace(motion, positions=seen), frames=list(range(6)))
     create_session(tmp_path / "s", [(n, tmp_path / f"{n}.csv") for n in "abc"])
     result = runner.invoke(app, ["calibrate", str(tmp_path / "s"), "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert doc["sensors"]["b"]["status"] == "calibrated" and "c" in doc["refused"]
-    assert "13" in doc["refused"]["c"] and "need 30" in doc["refused"]["c"]
+    assert "only 6 paired frames" in doc["refused"]["c"] and "need 8" in doc["refused"]["c"]
     session = open_session(tmp_path / "s")
     assert session.calibration_state() == {"a": "reference", "b": "calibrated",
                                            "c": "uncalibrated"}  # fmt: skip
