@@ -2,20 +2,32 @@
 ``--no-calibration``, then offsets estimated and every Kinect calibrated; each accepted
 sensor compared with ``truth/extrinsics.toml``.
 
-    python benchmarks/bench_calibration.py [--duration 30] [--seeds 0 1]
+    python benchmarks/bench_calibration.py [--duration 30] [--seeds 0 1] [--motions ...]
 
-Prints one line per (motion, seed, sensor) and the totals the issue's bar asks for: the
-share of non-reference sensors within 3 degrees and 10 cm, refusals (with reasons), any
-accepted sensor over 10 degrees or 20 cm (must be none) and aborted motions (must be none).
+Prints one line per (motion, seed, sensor), per motion the sensors within 3 degrees and
+10 cm, and the totals the issue's bar asks for: the share of non-reference sensors within
+3 degrees and 10 cm, refusals (with reasons), any accepted sensor over 10 degrees or 20 cm
+(must be none) and aborted motions (must be none).
 
-Measured (30 s, seeds 0 and 1, 5 sensors over 180 degrees; a loaded 2-core machine, 133 s):
-56 non-reference sensors, 19 within 3 degrees and 10 cm, none accepted outside that, 37
-refused with a reason, none aborted. Per motion, within / sensors: kick 6/8, punch 7/8,
-cross_arms 6/8 (every accepted one under 2.3 degrees and 11 cm; the refusals are the side-on
-sensors at +-90 degrees, bootstrap spread over 1 degree); walk_circle 0/8 and spin 0/8 (the
-speed correlation gives clock offsets seconds off for constant-speed gait and turning; every
-offset candidate is tried and refused: too few agreeing frames, or co-located/ambiguous);
-the shared BVH clips 0/16 (0.6 s and 8.9 s of motion: too few inlier frames).
+Measured (30 s, seeds 0 and 1, 5 sensors over 180 degrees; a loaded 2-core machine, 132 s):
+56 non-reference sensors, **49 within 3 degrees and 10 cm (88 %)**, none accepted outside
+that (every accepted one within 1 degree and 5 cm), 7 refused with a reason, none aborted.
+Per motion, within / sensors: walk_circle 8/8, cross_arms 8/8, kick 8/8, punch 8/8, the
+0.6 s CMU sprint 8/8, the 8.9 s PyMO walk 8/8, spin 1/8 (the other 7: "clock shift not
+pinned down to a frame": a frame of the spin is a 4 degree turn, and a frame's shift moves
+the pose 20 cm). Before this sweep's changes (pose-scanned clock shifts, mirror-aware fits,
+the pair graph with its joint refinement, 8 inlier frames instead of 30): 19 of 56, with
+walk_circle, spin and both BVH clips 0/8 each.
+
+Other seeds, same settings (seeds 2, 3, 4: 84 sensors, 245 s): 64 within (76 %), 1 accepted
+at 2.1 degrees and 10.7 cm (cross_arms seed 2; the old calibration with the true clock
+offsets lands at 2.0 degrees and 10.2 cm there: the simulated Kinects' slow per-joint bias
+of a standing subject, which no bootstrap sees), none over 10 degrees or 20 cm, 19 refused:
+walk_circle seeds 2 and 4 (6 sensors, a lap of the circle later explains the frames within
+15 % of the cost: ambiguous), spin seeds 2, 3, 4 (12, ambiguous or not pinned to a frame),
+one CMU sensor (7 inlier frames of 16). Seeds 5 to 9 of spin and walk_circle (40 sensors,
+154 s): walk_circle 20/20 (all within 0.35 degrees and 1.2 cm), spin 0/20 (all refused:
+ambiguous or not pinned to a frame), none accepted wrong.
 """
 
 from __future__ import annotations
@@ -89,6 +101,10 @@ def main() -> None:
     )
     for line in aborted:
         print("aborted:", line)
+    for motion in dict.fromkeys(r["motion"] for r in rows):
+        mine = [r for r in rows if r["motion"] == motion]
+        within = [r for r in mine if r in good]
+        print(f"{motion}: {len(within)}/{len(mine)} within 3 deg and 10 cm")
 
 
 if __name__ == "__main__":

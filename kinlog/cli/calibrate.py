@@ -63,8 +63,9 @@ def calibrate_command(
             stdout.print(
                 f"{name} -> {session.manifest.reference}{via}: median residual "
                 f"{100 * fit.median_residual_m:.2f} cm over {fit.inliers} of {fit.frames} "
-                f"frames ({fit.mirrored} mirrored left out), rotation {fit.rotation_deg:.2f} "
-                f"deg, translation [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m{kept}"
+                f"frames ({fit.mirrored} seen from behind, relabelled), rotation "
+                f"{fit.rotation_deg:.2f} deg, translation [{t[0]:.3f}, {t[1]:.3f}, "
+                f"{t[2]:.3f}] m{kept}"
             )
     if not ok:
         raise typer.Exit(1)

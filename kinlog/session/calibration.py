@@ -16,11 +16,13 @@ clock offset are coupled, so calibration finds them together, for every pair of 
    squares over the inlier frames (on Kinect v2 over every joint both track, on Azure over
    the torso: `CalibrationConfig.all_joints`), twice, dropping joints over ``3 x`` the median
    residual the second time; the fit's cost is the truncated cost of all paired frames;
-3. **choose**: the cheapest candidate, then every slot within ``FINE_SLOTS`` of it with that
-   transform, and the sub-frame offset that makes paired frames coincide. Another candidate
-   about as cheap (``AMBIGUOUS_RATIO``) with a pose over ``AMBIGUOUS_DEG`` apart makes the
-   pair **ambiguous**: a uniform spin or a circle at constant speed turns a time shift into
-   a rotation about its axis, and no data can tell them apart;
+3. **choose**: the cheapest candidate, then the cheapest of the frames within
+   ``FINE_SLOTS`` of it (each refitted), and the sub-frame offset that makes paired frames
+   coincide; a block bootstrap of that frame choice measures how far a frame's doubt moves
+   the pose (``shift_*_spread``). Another candidate about as cheap (``AMBIGUOUS_RATIO``)
+   with a pose over ``AMBIGUOUS_DEG`` apart makes the pair **ambiguous**: a uniform spin or
+   a circle at constant speed turns a time shift into a rotation about its axis, and no
+   data can tell them apart;
 4. **evidence** per pair: at least ``min_frames`` *inlier* frames (not merely paired ones:
    one inlier frame of 13 once gave a fit 155 degrees off with a plausible 3.7 cm
    residual), ``min_inlier_share`` of the paired, unmirrored frames agreeing, a median
@@ -33,7 +35,8 @@ clock offset are coupled, so calibration finds them together, for every pair of 
    reference), then ONE joint least-squares refinement of all poses over the
    correspondences of every supporting pair whose shift agrees with the tree's offsets;
 6. **quality bar** per sensor on the refined pose: a bootstrap of the whole refinement
-   (frames resampled in every pair) under the spread limits, the median residual of its
+   (frames resampled in every pair) under the spread limits, and so the clock-shift spreads
+   of the pairs on its path (added in quadrature), the median residual of its
    pairs under ``max_residual_m``, not co-located with the reference. The quality record
    (inlier frames, residual, bootstrap spreads, the frames' spatial spread, the pairs
    used) goes into the manifest whether the fit passed or was refused.
@@ -102,11 +105,13 @@ CALIBRATION_JOINTS: dict[str, tuple[str, ...]] = {
 }
 
 # A candidate shift whose fit costs at most this many times the best one's, with a pose this
-# far apart, makes a pair ambiguous; candidates closer than SEPARATION_NS are one shift.
+# far apart, makes a pair ambiguous; candidates closer than SEPARATION_NS are one shift. The
+# margin is wide because two shifts pair different stretches of the recording, whose costs
+# differ by a few % anyway: on simulated spins a wrong alias cost 5 % less than the truth.
 AMBIGUOUS_RATIO = 1.15
 AMBIGUOUS_DEG = 5.0
 SEPARATION_NS = 500_000_000
-# Slots either side of the chosen shift re-scored with its transform (the scan's one-frame
+# Slots (frames) either side of the chosen shift refitted and compared (the scan's one-frame
 # hypotheses resolve a slow motion's shift to a slot or two).
 FINE_SLOTS = 3
 # Frames per block of the bootstrap over the clock shift's slot (frames a second apart are
