@@ -129,16 +129,17 @@ SCAN_HALF_WINDOW_S = 300.0
 REFINE_ON_EVERY_JOINT = ("kinect_v2",)
 
 # RANSAC scores each hypothesis on this many frames (spread evenly), and the best
-# RANSAC_FINAL of them on every frame.
+# RANSAC_FINAL of them on RANSAC_SCORE_FRAMES.
 RANSAC_SAMPLE = 150
 RANSAC_FINAL = 8
+RANSAC_SCORE_FRAMES = 1000
 # Added to a frame's cost with left and right exchanged: breaks the tie of a symmetric pose
 # in favour of the labels as reported (the common case), far under a limb's disagreement.
 MIRROR_PENALTY = 0.01
 
-# Paired frames used per sensor, spread evenly over the session: a rigid fit needs far fewer,
-# and this bounds memory for hour-long captures.
-MAX_FRAMES = 5000
+# Paired frames used per pair, spread evenly over the session: a rigid fit needs far fewer
+# (a minute of frames), and this bounds memory and time for hour-long captures.
+MAX_FRAMES = 2000
 
 
 @dataclass(frozen=True)
@@ -362,7 +363,7 @@ def calibrate_pair(
     src = [np.where(c[..., None], v, np.nan) for c, v in zip(cal, views, strict=True)]
     dst = [np.where(c[..., None], ref, np.nan) for c in cal]
     fine_ok = [ref_ok & ok & fine_use for ok in views_ok]
-    scoring = (ref, views, fine_ok)
+    scoring = (np.nan_to_num(ref), [np.nan_to_num(v) for v in views], fine_ok)
     best = _ransac(src, dst, cal, scoring, config) if start is None else start
     label = np.argmin(_labelling_costs(best, *scoring, config), axis=0)  # 1: left/right swapped
     with np.errstate(invalid="ignore"):
@@ -447,17 +448,20 @@ def _quality(
 def _labelling_costs(transform: np.ndarray, reference: np.ndarray, views: list[np.ndarray],
                      oks: list[np.ndarray], config: CalibrationConfig) -> np.ndarray:  # fmt: skip
     """(2, frames) truncated cost of each frame under ``transform`` as reported and with
-    left and right exchanged, over the joints of the final fit (``oks``: tracked in both,
-    per labelling); the exchanged one pays ``MIRROR_PENALTY``: a standing, symmetric torso
-    seen from behind fits as well with the labels as reported and the sensor put in front
-    of the subject, and only the limbs (or a tie-break) tell which is true."""
-    moved = [apply(transform, np.nan_to_num(view)) for view in views]
-    costs = np.stack([
-        np.where(ok.sum(axis=1) >= config.min_joints, truncated_cost(
-            np.sum((m - np.nan_to_num(reference)) ** 2, axis=2), ok, config.inlier_m), 1.0)
-        for m, ok in zip(moved, oks, strict=True)])  # fmt: skip
-    costs[1] += MIRROR_PENALTY
-    return costs
+    left and right exchanged (``views``, NaN-free), over the joints of the final fit
+    (``oks``: tracked in both, per labelling); the exchanged one pays ``MIRROR_PENALTY``:
+    a standing, symmetric torso seen from behind fits as well with the labels as reported
+    and the sensor put in front of the subject, and only the limbs (or a tie-break) tell
+    which is true."""
+    costs = []
+    for view, ok in zip(views, oks, strict=True):
+        diff = apply(transform, view) - reference
+        r2 = np.einsum("fjk,fjk->fj", diff, diff)
+        costs.append(np.where(ok.sum(axis=1) >= config.min_joints,
+                              truncated_cost(r2, ok, config.inlier_m), 1.0))  # fmt: skip
+    out = np.stack(costs)
+    out[1] += MIRROR_PENALTY
+    return out
 
 
 def _ransac(src: list[np.ndarray], dst: list[np.ndarray], mask: list[np.ndarray],
@@ -471,9 +475,13 @@ def _ransac(src: list[np.ndarray], dst: list[np.ndarray], mask: list[np.ndarray]
     draws = rng.choice(options, size=min(config.hypotheses, len(options)), replace=False)
     frames = len(src[0])
     # Every hypothesis is scored on a sample of frames first, the best few on all of them.
-    sample = np.linspace(0, frames - 1, min(frames, RANSAC_SAMPLE)).astype(int)
     reference, views, oks = scoring
-    sampled = (reference[sample], [v[sample] for v in views], [ok[sample] for ok in oks])
+
+    def frames_of(count: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+        pick = np.linspace(0, frames - 1, min(frames, count)).astype(int)
+        return reference[pick], [v[pick] for v in views], [ok[pick] for ok in oks]
+
+    sampled, scored_on = frames_of(RANSAC_SAMPLE), frames_of(RANSAC_SCORE_FRAMES)
     scored = []
     for draw in draws:
         k, frame = divmod(int(draw), frames)
@@ -482,7 +490,7 @@ def _ransac(src: list[np.ndarray], dst: list[np.ndarray], mask: list[np.ndarray]
                        hypothesis))  # fmt: skip
     best, best_cost = np.eye(4), np.inf
     for _, hypothesis in sorted(scored, key=lambda c: c[0])[:RANSAC_FINAL]:
-        cost = float(_labelling_costs(hypothesis, *scoring, config).min(axis=0).sum())
+        cost = float(_labelling_costs(hypothesis, *scored_on, config).min(axis=0).sum())
         if cost < best_cost:
             best, best_cost = hypothesis, cost
     return best

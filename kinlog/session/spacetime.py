@@ -15,8 +15,9 @@ the pose itself:
    right exchanged: a sensor seeing the back mirrors them) are hypotheses, and each is
    scored over more such pairs by the truncated cost ``mean min(r^2 / tau^2, 1)`` over
    joints (each frame in its better labelling); the shift's cost is its best hypothesis's;
-3. the shifts are scanned every ``step`` slots, then at every slot around the best local
-   minima, which `candidate_shifts` returns, best first, at least ``separation_ns`` apart.
+3. the shifts are scanned every ``step`` slots with half the frames, then at every slot
+   around the best local minima with all of them; `candidate_shifts` returns the lowest of
+   those, best first, at least ``separation_ns`` apart.
 
 The right shift pairs the same moments and its cost is the noise floor (0.2 on simulated
 Kinect v2 at 3 m with ``tau`` = 10 cm); a repeating motion's aliases cost more as soon as
@@ -102,12 +103,14 @@ def scan_shifts(
     hypotheses: int = 6,
     evaluations: int = 48,
     step: int = 2,
-    refine: int = 4,
+    shortlist: int = 24,
 ) -> ShiftScan:
     """Score shifts of ``b``'s clock against ``a`` (module docstring). ``a``, ``b``: (times
     ns ascending, positions (F, J, 3) in the sensor's own frame, tracked (F, J) bool);
-    ``mirror``: the joint permutation exchanging left and right. ``refine``: local minima
-    of the coarse scan re-scanned at every slot."""
+    ``mirror``: the joint permutation exchanging left and right. The coarse pass scores
+    every ``step``-th shift with half the ``hypotheses`` and ``evaluations``; its
+    ``shortlist`` best local minima are scored at every slot around them with all of them,
+    and only those shifts get a finite cost."""
     times_a, pos_a, ok_a = a
     times_b, pos_b, ok_b = b
     empty = ShiftScan(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), period_ns)
@@ -135,27 +138,44 @@ def scan_shifts(
     need = max(min_overlap * min(present_a.sum(), present_b.sum()), 2)
     cost = np.full(len(shifts), np.inf)
     frames_b = np.flatnonzero(present_b)
+    usable = pairs >= need
+    # Coarse: every ``step`` slots with half the frames; then the shortlisted minima's
+    # neighbourhoods at every slot with all of them (only those costs are returned).
+    light = _context(slots_a, tracked_a, slots_b, tracked_b, mirror, frames_b,
+                     max(hypotheses // 2, 2), max(evaluations // 2, 16), tau_m, min_joints)
+    full = _context(slots_a, tracked_a, slots_b, tracked_b, mirror, frames_b, hypotheses,
+                    evaluations, tau_m, min_joints)  # fmt: skip
+    coarse = np.full(len(shifts), np.inf)
+    tried = np.flatnonzero(usable)[:: max(step, 1)]
+    coarse[tried] = _score(shifts[tried], light)
+    for best in _local_minima(coarse, shortlist, max(2 * step, 1)):
+        around = np.arange(max(best - step, 0), min(best + step + 1, len(shifts)))
+        around = around[usable[around] & ~np.isfinite(cost[around])]
+        if len(around):
+            cost[around] = _score(shifts[around], full)
+    return ShiftScan((shifts * period_ns).round().astype(np.int64), cost, pairs, period_ns)
+
+
+_Context = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                 np.ndarray, float, int]
+
+
+def _context(slots_a: np.ndarray, tracked_a: np.ndarray, slots_b: np.ndarray,
+             tracked_b: np.ndarray, mirror: np.ndarray, frames_b: np.ndarray, hypotheses: int,
+             evaluations: int, tau_m: float, min_joints: int) -> _Context:  # fmt: skip
+    """What `_score` needs: the slots, and b's evaluation and hypothesis frames spread
+    evenly over its present frames."""
     evaluate = frames_b[np.linspace(0, len(frames_b) - 1, min(evaluations, len(frames_b)))
                         .astype(int)]  # fmt: skip
     hypothesis = frames_b[np.linspace(0, len(frames_b) - 1, min(hypotheses, len(frames_b)) + 2)
                           .astype(int)[1:-1]]  # fmt: skip
     if len(hypothesis) == 0:
         hypothesis = frames_b[:1]
-    context = (slots_a, tracked_a, slots_b, tracked_b, mirror, evaluate, hypothesis, tau_m,
-               min_joints)  # fmt: skip
-    usable = pairs >= need
-    coarse = np.flatnonzero(usable)[:: max(step, 1)]
-    cost[coarse] = _score(shifts[coarse], context)
-    if step > 1 and refine > 0 and np.isfinite(cost).any():
-        for best in _local_minima(cost, refine, max(2 * step, 1)):
-            around = np.arange(max(best - step, 0), min(best + step + 1, len(shifts)))
-            around = around[usable[around] & ~np.isfinite(cost[around])]
-            if len(around):
-                cost[around] = _score(shifts[around], context)
-    return ShiftScan((shifts * period_ns).round().astype(np.int64), cost, pairs, period_ns)
+    return (slots_a, tracked_a, slots_b, tracked_b, mirror, evaluate, hypothesis, tau_m,
+            min_joints)  # fmt: skip
 
 
-def _score(shifts: np.ndarray, context: tuple) -> np.ndarray:  # type: ignore[type-arg]
+def _score(shifts: np.ndarray, context: _Context) -> np.ndarray:
     """The cost of each shift (slots): best one-frame hypothesis, mirror-aware."""
     slots_a, tracked_a, slots_b, tracked_b, mirror, evaluate, hypothesis, tau, min_joints = context
     out = np.full(len(shifts), np.inf)
