@@ -9,7 +9,7 @@ Prints one line per (motion, seed, sensor), per motion the sensors within 3 degr
 3 degrees and 10 cm, refusals (with reasons), any accepted sensor over 10 degrees or 20 cm
 (must be none) and aborted motions (must be none).
 
-Measured (30 s, seeds 0 and 1, 5 sensors over 180 degrees; a loaded 2-core machine, 132 s):
+Measured (30 s, seeds 0 and 1, 5 sensors over 180 degrees; a loaded 2-core machine, 79 s):
 56 non-reference sensors, **49 within 3 degrees and 10 cm (88 %)**, none accepted outside
 that (every accepted one within 1 degree and 5 cm), 7 refused with a reason, none aborted.
 Per motion, within / sensors: walk_circle 8/8, cross_arms 8/8, kick 8/8, punch 8/8, the
@@ -19,15 +19,15 @@ the pose 20 cm). Before this sweep's changes (pose-scanned clock shifts, mirror-
 the pair graph with its joint refinement, 8 inlier frames instead of 30): 19 of 56, with
 walk_circle, spin and both BVH clips 0/8 each.
 
-Other seeds, same settings (seeds 2, 3, 4: 84 sensors, 245 s): 64 within (76 %), 1 accepted
+Other seeds, same settings (seeds 2, 3, 4: 84 sensors, 129 s): 65 within (77 %), 1 accepted
 at 2.1 degrees and 10.7 cm (cross_arms seed 2; the old calibration with the true clock
 offsets lands at 2.0 degrees and 10.2 cm there: the simulated Kinects' slow per-joint bias
-of a standing subject, which no bootstrap sees), none over 10 degrees or 20 cm, 19 refused:
-walk_circle seeds 2 and 4 (6 sensors, a lap of the circle later explains the frames within
-15 % of the cost: ambiguous), spin seeds 2, 3, 4 (12, ambiguous or not pinned to a frame),
-one CMU sensor (7 inlier frames of 16). Seeds 5 to 9 of spin and walk_circle (40 sensors,
-154 s): walk_circle 20/20 (all within 0.35 degrees and 1.2 cm), spin 0/20 (all refused:
-ambiguous or not pinned to a frame), none accepted wrong.
+of a standing subject, which no bootstrap sees), none over 10 degrees or 20 cm, 18 refused:
+walk_circle seeds 2 and 4 (6 sensors: a lap of the circle later explains the frames within
+15 % of the cost, ambiguous), spin (11: ambiguous or not pinned to a frame), one CMU sensor
+(7 inlier frames of 16). Seeds 5 to 9 of spin and walk_circle (40 sensors, 88 s):
+walk_circle 20/20 (all within 0.35 degrees and 1.2 cm), spin 0/20 (all refused), none
+accepted wrong.
 """
 
 from __future__ import annotations

@@ -346,10 +346,11 @@ def test_calibration_exits_1_when_no_sensor_calibrated(tmp_path: Path) -> None:
     assert "b" in json.loads(result.stdout)["refused"]
 
 
-@pytest.mark.parametrize("motion", ["kick", "spin"])
+@pytest.mark.parametrize("motion", ["kick", "spin", "walk_circle"])
 def test_simulated_calibration_is_accurate_or_refused(tmp_path: Path, motion: str) -> None:
     """--no-calibration sessions: offsets estimated, then calibrate. Facing sensors of a
-    standing motion land within 3 degrees and 10 cm; a spin in place (every clock alias
+    standing motion, and of a walk around a circle (whose clock offsets the speed correlation
+    gets seconds wrong), land within 3 degrees and 10 cm; a spin in place (every clock alias
     fits) is refused, never accepted wrong. The full sweep: benchmarks/bench_calibration.py."""
     from kinlog.session.calibration import calibrate_sensors, calibration_error
     from kinlog.simulate.rig import Rig
@@ -365,7 +366,7 @@ def test_simulated_calibration_is_accurate_or_refused(tmp_path: Path, motion: st
     for name in accepted:
         assert errors[name]["rotation_deg"] < 10 and errors[name]["translation_m"] < 0.2
     assert all(o.reason for o in outcomes.values() if o.status == "refused")
-    if motion == "kick":
+    if motion in ("kick", "walk_circle"):
         good = [n for n in accepted
                 if errors[n]["rotation_deg"] < 3 and errors[n]["translation_m"] < 0.1]  # fmt: skip
         assert len(good) == 2, outcomes
