@@ -308,20 +308,21 @@ def test_uncalibrated_paths_say_so(tmp_path: Path) -> None:
 
 
 def test_calibration_refuses_too_few_inlier_frames_without_aborting(tmp_path: Path) -> None:
-    """Sensor b sees the subject (rotated and shifted); sensor c has 13 frames. c is refused
-    with its reason, b calibrated, exit 0; then --json keeps b's fit unless --force."""
+    """Sensor b sees the subject (rotated and shifted); sensor c has 6 frames (under
+    ``min_frames``, 8). c is refused with its reason, b calibrated, exit 0; then --json keeps
+    b's fit unless --force."""
     motion = wave_motion(300, seed=9)
     rot = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
     seen = (motion.positions - np.array([1.5, 0.0, 1.0])) @ rot
     write_kinect_csv(tmp_path / "a.csv", motion)
     write_kinect_csv(tmp_path / "b.csv", replace(motion, positions=seen))
-    write_kinect_csv(tmp_path / "c.csv", replace(motion, positions=seen), frames=list(range(13)))
+    write_kinect_csv(tmp_path / "c.csv", replace(motion, positions=seen), frames=list(range(6)))
     create_session(tmp_path / "s", [(n, tmp_path / f"{n}.csv") for n in "abc"])
     result = runner.invoke(app, ["calibrate", str(tmp_path / "s"), "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert doc["sensors"]["b"]["status"] == "calibrated" and "c" in doc["refused"]
-    assert "13" in doc["refused"]["c"] and "need 30" in doc["refused"]["c"]
+    assert "only 6 paired frames" in doc["refused"]["c"] and "need 8" in doc["refused"]["c"]
     session = open_session(tmp_path / "s")
     assert session.calibration_state() == {"a": "reference", "b": "calibrated",
                                            "c": "uncalibrated"}  # fmt: skip
@@ -345,10 +346,11 @@ def test_calibration_exits_1_when_no_sensor_calibrated(tmp_path: Path) -> None:
     assert "b" in json.loads(result.stdout)["refused"]
 
 
-@pytest.mark.parametrize("motion", ["kick", "spin"])
+@pytest.mark.parametrize("motion", ["kick", "spin", "walk_circle"])
 def test_simulated_calibration_is_accurate_or_refused(tmp_path: Path, motion: str) -> None:
     """--no-calibration sessions: offsets estimated, then calibrate. Facing sensors of a
-    standing motion land within 3 degrees and 10 cm; a spin in place (every clock alias
+    standing motion, and of a walk around a circle (whose clock offsets the speed correlation
+    gets seconds wrong), land within 3 degrees and 10 cm; a spin in place (every clock alias
     fits) is refused, never accepted wrong. The full sweep: benchmarks/bench_calibration.py."""
     from kinlog.session.calibration import calibrate_sensors, calibration_error
     from kinlog.simulate.rig import Rig
@@ -364,7 +366,7 @@ def test_simulated_calibration_is_accurate_or_refused(tmp_path: Path, motion: st
     for name in accepted:
         assert errors[name]["rotation_deg"] < 10 and errors[name]["translation_m"] < 0.2
     assert all(o.reason for o in outcomes.values() if o.status == "refused")
-    if motion == "kick":
+    if motion in ("kick", "walk_circle"):
         good = [n for n in accepted
                 if errors[n]["rotation_deg"] < 3 and errors[n]["translation_m"] < 0.1]  # fmt: skip
         assert len(good) == 2, outcomes
