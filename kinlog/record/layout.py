@@ -11,8 +11,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
-import rerun.components as rrc
 
 from converters.schema import COORDINATES
 from converters.skeletons import SkeletonModel
@@ -59,6 +59,32 @@ def hide_labels(rec: rr.RecordingStream, path: str, radius: float | None = None)
     )
 
 
+class ArrowBatch:
+    """A component batch that is a ready Arrow array (Rerun's ``ComponentBatchLike``): the
+    recorder builds its columns' arrays from numpy directly, without copying them. The
+    component batches (``rrc.ScalarBatch`` and the like) copy every value once more
+    (``np.asarray(...).flatten()``) and check it, on a few thousand columns a recording."""
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def arrow_column(descriptor: Any, values: pa.Array, offsets: np.ndarray) -> rr.ComponentColumn:
+    """A component column of ``len(offsets) - 1`` rows, row i holding
+    ``values[offsets[i]:offsets[i + 1]]``."""
+    return rr.ComponentColumn(descriptor, ArrowBatch(values), offsets=offsets)
+
+
+def _values(array: np.ndarray, dtype: pa.DataType) -> pa.Array:
+    """``array``, flattened, as an Arrow array of ``dtype`` (no copy when it is contiguous and
+    of that type already; NaN stays a value, as in Rerun's own batches)."""
+    flat = np.ascontiguousarray(array, dtype=dtype.to_pandas_dtype()).reshape(-1)
+    return pa.array(flat, type=dtype)
+
+
 def send_skeleton(
     rec: rr.RecordingStream,
     path: str,
@@ -72,8 +98,9 @@ def send_skeleton(
     (n, J)), keypoint ids and one class, sent as columns; ``radii`` (n, J), when given, sizes
     each point (the recorder shows a sensor joint's weight that way).
 
-    The columns are what ``rr.Points3D.columns(...).partition(lengths)`` makes, built from
-    the component batches and the frames' offsets directly: that call first cuts every
+    The columns are what ``rr.Points3D.columns(...).partition(lengths)`` makes (the same
+    Arrow types, Position3D float32 triples, KeypointId and ClassId uint16, Radius float32),
+    built as Arrow arrays from the frames' offsets directly: that call first cuts every
     component into one-point rows and then cuts them again, which costs more than the
     sending (a recording sends hundreds of these)."""
     # the present points in row-major order, as points[present] gives them, taken by flat
@@ -81,36 +108,43 @@ def send_skeleton(
     # times slower (the recorder sends a few hundred of these)
     flat = np.flatnonzero(present)
     n_joints = present.shape[1]
-    keypoints = flat % n_joints
     # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
     # point can be dropped (partition(lengths) silently drops those beyond a short sum)
     offsets = np.zeros(len(present) + 1, dtype=np.int32)
-    np.cumsum(present.sum(axis=1), out=offsets[1:])
-    taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0)
-    batches = [
-        (_POINTS.descriptor_positions(), rrc.Position3DBatch(taken)),
-        (_POINTS.descriptor_keypoint_ids(), rrc.KeypointIdBatch(keypoints)),
-        (_POINTS.descriptor_class_ids(), rrc.ClassIdBatch(np.full(len(keypoints), class_id))),
+    np.cumsum(np.count_nonzero(present, axis=1), out=offsets[1:])
+    taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0).astype(np.float32)
+    positions = pa.FixedSizeListArray.from_arrays(
+        pa.array(taken.reshape(-1), type=pa.float32()), type=_POSITION3D
+    )
+    columns = [
+        arrow_column(_POINTS.descriptor_positions(), positions, offsets),
+        arrow_column(_POINTS.descriptor_keypoint_ids(), _values(flat % n_joints, _U16), offsets),
+        arrow_column(
+            _POINTS.descriptor_class_ids(),
+            pa.array(np.full(len(flat), class_id, dtype=np.uint16), type=_U16),
+            offsets,
+        ),
     ]
     if radii is not None:
         sizes = np.ascontiguousarray(radii).reshape(-1).take(flat)
-        batches.append((_POINTS.descriptor_radii(), rrc.RadiusBatch(sizes)))
-    columns = [rr.ComponentColumn(d, batch, offsets=offsets) for d, batch in batches]
+        columns.append(arrow_column(_POINTS.descriptor_radii(), _values(sizes, _F32), offsets))
     rec.send_columns(path, indexes=indexes, columns=columns)
 
 
 def scalar_columns(values: np.ndarray) -> list[rr.ComponentColumn]:
     """``values`` (n, k) as the Scalars column of n rows of k series each: what
-    ``rr.Scalars.columns(scalars=values)`` makes, from the batch and the offsets directly
-    (a recording sends a few thousand of these; the archetype's own path costs twice the
-    sending)."""
-    values = np.asarray(values, dtype=np.float64)
+    ``rr.Scalars.columns(scalars=values)`` makes (a list of float64 per row), from an Arrow
+    array of the values and the offsets directly, without a copy when ``values`` is a
+    contiguous float64 array (a recording sends a few thousand of these; the archetype's own
+    path costs twice the sending)."""
+    values = np.asarray(values)
     if values.ndim != 2:
         raise ValueError(f"scalars need a (frames, series) array, got shape {values.shape}")
     n, k = values.shape
     offsets = np.arange(n + 1, dtype=np.int32) * k
-    batch = rrc.ScalarBatch(values.reshape(-1))
-    return [rr.ComponentColumn(_SCALARS.descriptor_scalars(), batch, offsets=offsets)]
+    return [arrow_column(_SCALARS.descriptor_scalars(), _values(values, _F64), offsets)]
 
 
 _POINTS, _SCALARS = rr.Points3D, rr.Scalars
+_U16, _F32, _F64 = pa.uint16(), pa.float32(), pa.float64()
+_POSITION3D = pa.list_(pa.field("item", pa.float32(), nullable=False), 3)

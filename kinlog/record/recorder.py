@@ -377,23 +377,25 @@ class Recorder:
         frames, t_ns = chunk["frame"], chunk["t_ns"]
         index = self._indexes(frames, t_ns)
         positions = chunk["positions"]  # (n, S, J, 3)
-        observed = chunk["valid"] & finite_xyz(positions)
         primary = self.options.methods[0]
         noise = np.asarray(chunk["primary.noise"], dtype=np.float64)  # (n, S, J)
         weights = observation_weights(noise)
         swapped = chunk["primary.swapped"].astype(bool)  # (n, S)
         # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
         by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
-        radii = style.weight_radius(by_point)
-        by_sensor = np.ascontiguousarray(positions.transpose(1, 0, 2, 3))  # one copy, not S
+        # sensor-major copies, one per array for all sensors: a sensor's (n, J) slice of
+        # an (n, S, J) array is strided, and each send would copy it again
+        radii = sensor_major(style.weight_radius(by_point))
+        by_sensor = sensor_major(positions)
+        observed = sensor_major(chunk["valid"]) & finite_xyz(by_sensor)
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
                 f"world/{sensor}/skeleton",
                 index,
                 by_sensor[s],
-                observed[:, s],
+                observed[s],
                 s + 1,
-                radii[:, s],
+                radii[s],
             )
         for method in self.options.methods:
             estimate = chunk[f"{method}.position"]
@@ -438,7 +440,7 @@ class Recorder:
         vote = chunk["primary.vote"].astype(np.float64)
         fast = chunk["primary.fast"].astype(bool)  # (n, J)
         discontinuous = discontinuous_observations(vote, fast, noise)
-        per_sensor = {
+        per_sensor = {  # each (S, n, J) float64, one transposing copy (and cast) per array
             "weight": weights,
             "noise": sd_cm,
             "d2": chunk["primary.d2"],
@@ -446,11 +448,12 @@ class Recorder:
             "theta": 100 * chunk["primary.theta"],
             "tracking_state": chunk["tracking_state"],
         }
-        swapped = chunk["primary.swapped"].astype(np.float64)  # (n, S)
+        by_sensor = {q: sensor_major(values, np.float64) for q, values in per_sensor.items()}
+        swapped = sensor_major(chunk["primary.swapped"], np.float64)  # (S, n)
         for s, sensor in enumerate(self.sensors):
-            for quantity, values in per_sensor.items():
-                self._scalars(f"fusion/{quantity}/{sensor}", index, values[:, s])
-            self._scalars(f"fusion/swapped/{sensor}", index, swapped[:, s : s + 1])
+            for quantity, values in by_sensor.items():
+                self._scalars(f"fusion/{quantity}/{sensor}", index, values[s])
+            self._scalars(f"fusion/swapped/{sensor}", index, swapped[s][:, None])
             rows = np.flatnonzero(capped[:, s].any(axis=1))  # only frames with a flag
             if len(rows):
                 values = np.where(capped[rows, s], 1.0, np.nan)
@@ -466,7 +469,7 @@ class Recorder:
         per_joint = {
             "fast": fast,
             "fused_noise": 100 * np.sqrt(fused_noise),
-            "innovation": 100 * np.linalg.norm(chunk["primary.innovation"], axis=-1),
+            "innovation": 100 * vector_norm(chunk["primary.innovation"]),
         }
         for quantity, values in per_joint.items():
             self._scalars(f"fusion/{quantity}", index, values)
@@ -484,7 +487,7 @@ class Recorder:
         evaluation = list(self.skeleton.evaluation)
         for method in self.options.methods:
             estimate = chunk[f"{method}.position"]
-            error_cm = 100 * np.linalg.norm(estimate - truth, axis=-1)
+            error_cm = 100 * vector_norm(estimate - truth)
             with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(error_cm[:, evaluation], axis=1)
@@ -541,6 +544,20 @@ def mirror_permutation(skeleton: SkeletonModel) -> np.ndarray:
     for left, right in skeleton.left_right:
         perm[left], perm[right] = right, left
     return perm
+
+
+def sensor_major(values: np.ndarray, dtype: type | None = None) -> np.ndarray:
+    """(S, n, ...) contiguous copy of an (n, S, ...) array (cast to ``dtype`` when given, in
+    the same pass): every sensor's slice is then contiguous, so sending it copies nothing."""
+    return np.ascontiguousarray(np.swapaxes(values, 0, 1), dtype=dtype)
+
+
+def vector_norm(vectors: np.ndarray) -> np.ndarray:
+    """(...) the Euclidean length of each (..., 3) vector: what ``np.linalg.norm(v, axis=-1)``
+    gives (the same sum of the squares in the same order, bit for bit), without numpy's slow
+    reduction over a trailing axis of three."""
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    return np.sqrt(x * x + y * y + z * z)
 
 
 def observation_weights(noise: np.ndarray) -> np.ndarray:
