@@ -621,13 +621,16 @@ def recording_name(session: str, method: str, when: datetime | None = None) -> s
     return f"{session} · {method} · {when:%Y-%m-%d %H:%M:%S} UTC"
 
 
-def scene_of(session: Session, options: RecordOptions, has_truth: bool) -> Scene:
+def scene_of(
+    session: Session, options: RecordOptions, has_truth: bool, plan: SyncPlan | None = None
+) -> Scene:
     """What the blueprint needs: sensors, methods, focus joint and the floor (the estimate
     of `Session.floor`, or without one a plane 1 m below the reference camera, normal to its
-    own up axis), with a camera that looks at the subject from behind the reference."""
+    own up axis), with a camera that looks at the subject from behind the reference. ``plan``:
+    the main subject's plan when the caller has it (the floor estimate samples it)."""
     skeleton = session.skeleton
     focus = skeleton.joints[focus_index(skeleton, options.focus_joint)]
-    floor = session.floor()
+    floor = session.floor(plan)
     if floor is not None:
         up, origin = np.asarray(floor.up, float), np.asarray(floor.origin, float)
     else:
@@ -676,7 +679,8 @@ def record_session(
     live.check()
     start = time.perf_counter()
     plan = session.plan(options.body)
-    scene = scene_of(session, options, truth is not None)
+    # the floor estimate samples the main subject's plan: this one, unless --body chose another
+    scene = scene_of(session, options, truth is not None, plan if options.body is None else None)
     recording_id = str(uuid.uuid4())
     name = recording_name(session.manifest.name, options.methods[0])
     rec = rr.RecordingStream("kinlog", recording_id=recording_id, send_properties=True)

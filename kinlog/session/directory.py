@@ -265,20 +265,22 @@ class Session:
         usable = np.array([st != "uncalibrated" for st in self.calibration_state().values()])
         return plan.coverage((min(firsts), max(lasts)), what, usable)
 
-    def floor(self) -> Floor | None:
+    def floor(self, plan: SyncPlan | None = None) -> Floor | None:
         """The floor plane and up direction: the manifest's (``[floor]``, written by
         ``kinlog calibrate``), else estimated from the data now (not saved; computed once per
-        opened session); None when the session shows no tracked feet."""
+        opened session); None when the session shows no tracked feet. ``plan``: the main
+        subject's plan (``self.plan()``), when the caller has computed it already."""
         if self.manifest.floor:
             return Floor.from_toml(self.manifest.floor)
         if not hasattr(self, "_floor_estimate"):
-            self._floor_estimate = self.estimate_floor(save=False)
+            self._floor_estimate = self.estimate_floor(save=False, plan=plan)
         return self._floor_estimate
 
-    def estimate_floor(self, save: bool = True) -> Floor | None:
+    def estimate_floor(self, save: bool = True, plan: SyncPlan | None = None) -> Floor | None:
         """Estimate the floor from the data (``kinlog.session.floor``) and, with ``save``,
-        store it in the manifest; None when the session has no tracked feet."""
-        floor = estimate_floor(self)
+        store it in the manifest; None when the session has no tracked feet. ``plan`` as for
+        `floor`."""
+        floor = estimate_floor(self, plan)
         if floor is not None and save:
             self.manifest = replace(self.manifest, floor=floor.to_toml())
             self.manifest.save(self.directory)

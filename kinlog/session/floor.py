@@ -37,6 +37,7 @@ from kinlog.errors import KinlogError
 
 if TYPE_CHECKING:
     from kinlog.session.directory import Session
+    from kinlog.session.sync import SyncPlan
 
 WORLD_CONVENTIONS = ("motive_y_up", "bvh_y_up", "ros_z_up", "lab_z_up")
 FOOT_JOINTS = ("FootLeft", "FootRight", "AnkleLeft", "AnkleRight", "FOOT_LEFT", "FOOT_RIGHT",
@@ -114,10 +115,11 @@ def _mocap_up(session: Session) -> np.ndarray | None:
     return None
 
 
-def estimate_floor(session: Session) -> Floor | None:
+def estimate_floor(session: Session, plan: SyncPlan | None = None) -> Floor | None:
     """The floor of ``session`` from its data (module docstring); None without any tracked
-    foot (or, without mocap, any tracked spine)."""
-    plan = session.plan()
+    foot (or, without mocap, any tracked spine). ``plan`` is the session's plan of its main
+    subject (``session.plan()``) when the caller has it already: computed otherwise."""
+    plan = plan if plan is not None else session.plan()
     skeleton = session.skeleton
     state = session.calibration_state()
     names = list(skeleton.joints)
