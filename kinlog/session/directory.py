@@ -104,6 +104,10 @@ def fusion_model(models: list[SkeletonModel]) -> SkeletonModel:
     )
 
 
+GATHERED = ("positions", "tracking_state")
+"""The columns `SensorView.gather` reads of a source's rows."""
+
+
 @dataclass(frozen=True)
 class SensorView:
     """How one Kinect's rows become frame-group entries: joints mapped, then transformed."""
@@ -120,7 +124,9 @@ class SensorView:
         positions = np.full((n, n_joints, 3), np.nan)
         tracking = np.zeros((n, n_joints), dtype=np.uint8)
         if present.any():
-            taken = take_rows(self.table, rows[present])
+            # only the two columns used: a take of every column copied the timestamps, frame
+            # numbers and body ids of each row too
+            taken = take_rows(self.table.select(GATHERED), rows[present])
             points = positions_array(taken)[:, self.joints].astype(np.float64)
             transform = np.eye(4) if local else self.spec.to_global
             positions[present] = points @ transform[:3, :3].T + transform[:3, 3]
