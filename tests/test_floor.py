@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from converters.skeletons import AZURE_KINECT, KINECT_V2
+from kinlog.session.directory import open_session
 from kinlog.session.floor import Floor, floor_from_points
+from kinlog.simulate.motion import builtin_motion
+from kinlog.simulate.writer import simulate_session
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -69,3 +75,18 @@ def test_no_estimate_without_feet() -> None:
     positions = np.zeros((50, AZURE_KINECT.n_joints, 3))
     tracked = np.zeros((50, AZURE_KINECT.n_joints), dtype=bool)
     assert floor_from_points(positions, tracked, AZURE_KINECT) is None
+
+
+def test_a_session_floor_from_a_given_plan_is_the_one_it_plans_itself(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """record passes the plan it computed: the floor samples that plan instead of planning
+    the session a second time, and comes out the same."""
+    simulate_session(tmp_path / "s", builtin_motion("walk_circle", 5, 0), seed=0)
+    alone = open_session(tmp_path / "s").floor()
+    session = open_session(tmp_path / "s")
+    plan = session.plan()
+    monkeypatch.setattr(session, "plan", lambda body=None: pytest.fail("planned again"))
+    given = session.floor(plan)
+    assert alone is not None and given is not None
+    assert np.array_equal(alone.up, given.up) and np.array_equal(alone.origin, given.origin)
