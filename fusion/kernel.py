@@ -5,6 +5,14 @@ One module on purpose: numba's on-disk cache (``cache=True``) checks the source 
 compiled function, not of the functions it calls, so a kernel split over files could load a
 stale machine-code copy of a callee after an edit. Here, any edit recompiles everything.
 
+Floating point. Every function is compiled with three of LLVM's fast-math flags, `FAST_MATH`:
+``contract`` (a*b + c as one fused multiply-add), ``arcp`` (x / y as x * (1 / y)) and ``nsz``
+(the sign of a zero ignored). They change values in the last bits only (over 3000 frames of
+the benchmark recording: identical decisions, relative differences under 2e-10 against the
+strict build) and give the ``default`` kernel about 5-10 % more frames/s. The flags that
+would assume no NaN or infinity (``nnan``, ``ninf``, numba's ``fastmath=True``) are not used:
+NaN marks every missing value here, and ``math.isfinite`` tests must keep working.
+
 Conventions. Nopython mode throughout (no object mode), in fixed types: float64 coordinates,
 int64 times in ns, uint8 tracking states, bool masks. The inputs come in a
 `fusion.block.FrameBlock`, the outputs go to a `fusion.block.BlockResult` (frame ``k`` of the
@@ -37,16 +45,18 @@ if TYPE_CHECKING:
     from fusion.block import History
 
 _Function = TypeVar("_Function", bound=Callable[..., object])
-_WITHOUT_REFCOUNTS: dict[str, Any] = {"_nrt": False}
+FAST_MATH = {"contract", "arcp", "nsz"}
+"""The fast-math flags of every kernel function (see the module docstring: no nnan / ninf)."""
+_EQUATION_OPTIONS: dict[str, Any] = {"_nrt": False, "fastmath": FAST_MATH}
 
 
 def equation(function: _Function) -> _Function:
     """``numba.njit(cache=True)`` for the functions below the block kernels: nopython mode,
-    machine code cached on disk, and no reference counting (numba's ``_nrt=False``). These
-    functions neither allocate nor return arrays, so the arrays they are handed stay owned by
-    the caller; without it, each call would pay two atomic operations per array argument, more
-    than the arithmetic of most of them."""
-    return cast(_Function, njit(cache=True, **_WITHOUT_REFCOUNTS)(function))
+    machine code cached on disk, the `FAST_MATH` flags, and no reference counting (numba's
+    ``_nrt=False``). These functions neither allocate nor return arrays, so the arrays they are
+    handed stay owned by the caller; without it, each call would pay two atomic operations per
+    array argument, more than the arithmetic of most of them."""
+    return cast(_Function, njit(cache=True, **_EQUATION_OPTIONS)(function))
 
 
 NAN = math.nan
@@ -678,7 +688,7 @@ def behind_observed_facing(facing: np.ndarray, sensor: np.ndarray) -> bool:
 # The proposed method, frame by frame.
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def fusion_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -697,7 +707,7 @@ def fusion_block(
         fusion_frame(frames, k, first + k, cfg, rig, state, out, scratch)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
@@ -974,7 +984,7 @@ def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
         out.process_noise[o, j] = out.bone_length[o, j] = NAN
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def raw_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1021,7 +1031,7 @@ def raw_block(
             out.reinitialised[o, j] = False
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def centre_kf_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1059,7 +1069,7 @@ def centre_kf_block(
             out.predicted[o, j] = state.initialised[j] and not seen
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def gated_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1138,7 +1148,7 @@ def gated_block(
 # costs more than a frame's fusion. Same classes both ways, so the fields keep their names.
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def run_fusion(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1158,7 +1168,7 @@ def run_fusion(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def run_raw(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1178,7 +1188,7 @@ def run_raw(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def run_centre_kf(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1198,7 +1208,7 @@ def run_centre_kf(
     )
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def run_gated(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1223,7 +1233,7 @@ def run_gated(
 # projection of the smoothed track.
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def project_track(
     position: np.ndarray,
     velocity: np.ndarray,
@@ -1248,7 +1258,7 @@ def project_track(
                       gain, chain, named_rig, params)  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST_MATH)
 def rts_smooth(history: History, constant_velocity: bool) -> None:
     """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
     velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:
