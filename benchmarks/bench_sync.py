@@ -22,8 +22,10 @@ of which 0.03 / 0.34 / 2.0 MB are the labels (before, with every track a copy of
 (windows of 16,384 frames, medians of more than 65,536 distances by counting passes). The
 per-frame loop 3.2k / 4.4k / 2.3k frames/s (0.57 / 4.1 / 47 s, peak 0.8 / 8.1 MB at 1 / 10
 minutes): x80-140. Association of the simulated 10-minute session costs 0.2 s cold, 0.09 s
-from the cache, so the cache saves next to nothing (evaluate 32 s with it, 15 s without;
-record 8.8 s with, 7.0 s without: noise on this machine).
+from the cache, so the cache saves next to nothing (loaded: evaluate 32 s with it, 15 s
+without; record 8.8 s with, 7.0 s without: noise). On a quiet machine (load under 1):
+association 0.089 s cold, 0.018 s cached; `kinlog evaluate` 4.36 s with the cache against
+4.41 s without (0.05 s saved), `kinlog record` 3.32 s against 3.40 s (0.08 s saved).
 """
 
 from __future__ import annotations
