@@ -43,7 +43,6 @@ from converters.schema import (
 from converters.skeletons import AZURE_KINECT
 
 FORMAT = "azure_kinect_csv"
-_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
 RATE_HZ = 30.0
 _J = AZURE_KINECT.n_joints
 # Azure confidence level (0 none, 1 low, 2 medium, 3 high) -> schema tracking state.
@@ -169,41 +168,32 @@ class _AzureRows(RowTextReader):
         }
         limit = TIMESTAMP_LIMIT_NS // 1000
         line = 2
-        with open(self.path, "rb") as fh:
-            fh.readline()
-            pending = b""
-            while True:
-                data = fh.read(_FAST_BLOCK)
-                self._fast_pos = fh.tell()
-                text = pending + data
-                cut = text.rfind(b"\n") + 1 if data else len(text)
-                text, pending = text[:cut], text[cut:]
-                if text:
-                    try:
-                        table = pa_csv.read_csv(pa.py_buffer(text), **options)
-                    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
-                        return
-                    if table.num_rows != text.count(b"\n") or any(
-                        col.null_count for col in table.columns
-                    ):
-                        return  # blank lines or empty cells: the line path counts lines
-                    values = np.column_stack(
-                        [col.to_numpy() for col in table.combine_chunks().columns]
-                    )
-                    ts, body = values[:, self.ts_col], values[:, self.body_col]
-                    if not (
-                        np.isfinite(values).all()
-                        and (np.abs(ts) <= limit).all()
-                        and (ts == np.round(ts)).all()
-                        and (np.abs(body) < 2.0**63).all()
-                        and (body == np.round(body)).all()
-                    ):
-                        return
-                    yield values, list(range(line, line + len(values)))
-                    line += len(values)
-                if not data:
-                    self._fast_complete = True
+        for text, last in self.whole_line_blocks(skip_first_line=True):
+            if text:
+                try:
+                    table = pa_csv.read_csv(pa.py_buffer(text), **options)
+                except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
                     return
+                if table.num_rows != text.count(b"\n") or any(
+                    col.null_count for col in table.columns
+                ):
+                    return  # blank lines or empty cells: the line path counts lines
+                values = np.column_stack(
+                    [col.to_numpy() for col in table.combine_chunks().columns]
+                )
+                ts, body = values[:, self.ts_col], values[:, self.body_col]
+                if not (
+                    np.isfinite(values).all()
+                    and (np.abs(ts) <= limit).all()
+                    and (ts == np.round(ts)).all()
+                    and (np.abs(body) < 2.0**63).all()
+                    and (body == np.round(body)).all()
+                ):
+                    return
+                yield values, list(range(line, line + len(values)))
+                line += len(values)
+            if last:
+                self._fast_complete = True
 
 
 class _OrientationRows(_AzureRows):

@@ -250,6 +250,11 @@ class FileReader:
         """Release what the reader holds (files, arrays); safe to call twice."""
 
 
+FAST_BLOCK_BYTES = 1 << 22
+"""Bytes of text a reader's block-parsing fast path parses at a time (memory stays bounded by
+the block)."""
+
+
 class TextReader(FileReader):
     """Base for text formats: owns the open file, its name and the current line number.
 
@@ -323,6 +328,26 @@ class TextReader(FileReader):
         file, ahead of the parser by at most one buffer, or a fast path's own handle)."""
         own = self._file.buffer.tell() if isinstance(self._file, io.TextIOWrapper) else 0
         return max(own, self._fast_pos)
+
+    def whole_line_blocks(self, skip_first_line: bool = False) -> Iterator[tuple[bytes, bool]]:
+        """The file, read on its own handle, as ``(text, last)`` blocks of whole lines of
+        about `FAST_BLOCK_BYTES` each (a block-parsing fast path's input): each block is cut
+        after its last newline and the rest carried into the next; the ``last`` block is
+        whatever remains at end of file (possibly empty, possibly a line without its
+        newline). Keeps `position` current; ``skip_first_line`` passes over a header line."""
+        with open(self.path, "rb") as fh:
+            if skip_first_line:
+                fh.readline()
+            pending = b""
+            while True:
+                data = fh.read(FAST_BLOCK_BYTES)
+                self._fast_pos = fh.tell()
+                text = pending + data
+                cut = text.rfind(b"\n") + 1 if data else len(text)
+                text, pending = text[:cut], text[cut:]
+                yield text, not data
+                if not data:
+                    return
 
     def ends_with_newline(self) -> bool:
         """Whether the file's last byte ends a line (an empty file counts as ended): a fast

@@ -26,7 +26,6 @@ _N_FIELDS = 1 + 4 * KINECT_V2.n_joints
 # Column names for pyarrow's CSV reader: the fields, then the empty cell after the trailing
 # comma.
 _NAMES = [f"f{i}" for i in range(_N_FIELDS + 1)]
-_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
 
 
 def sniff(head: str) -> bool:
@@ -93,28 +92,20 @@ class KinectCsvReader(RowTextReader):
                 include_columns=_NAMES[:-1],
             ),
         }
-        with open(self.path, "rb") as fh:
-            pending = b""
-            while True:
-                data = fh.read(_FAST_BLOCK)
-                self._fast_pos = fh.tell()
-                text = pending + data
-                cut = text.rfind(b"\n") + 1 if data else len(text)
-                text, pending = text[:cut], text[cut:]
-                if text.strip():
-                    try:
-                        table = pa_csv.read_csv(pa.py_buffer(text), **options)
-                    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
-                        return
-                    if any(col.null_count for col in table.columns):
-                        return
-                    if table.num_rows:
-                        yield np.column_stack(
-                            [col.to_numpy() for col in table.combine_chunks().columns]
-                        )
-                if not data:
-                    self._fast_complete = True
+        for text, last in self.whole_line_blocks():
+            if text.strip():
+                try:
+                    table = pa_csv.read_csv(pa.py_buffer(text), **options)
+                except (pa.ArrowInvalid, pa.ArrowTypeError, OSError):
                     return
+                if any(col.null_count for col in table.columns):
+                    return
+                if table.num_rows:
+                    yield np.column_stack(
+                        [col.to_numpy() for col in table.combine_chunks().columns]
+                    )
+            if last:
+                self._fast_complete = True
 
 
 

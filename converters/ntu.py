@@ -134,40 +134,30 @@ class NtuReader(TextReader):
         """Batches from pyarrow-parsed blocks of whole frames; returns (frame, line) where
         it stopped: the first frame it did not convert and that frame's first line."""
         frame, line = 0, 2  # line 1 holds the frame count
-        with open(self.path, "rb") as fh:
-            fh.readline()
-            carry: pa.Array = pa.array([], pa.string())
-            pending = b""
-            while True:
-                data = fh.read(_FAST_BLOCK)
-                self._fast_pos = fh.tell()
-                text = pending + data
-                cut = text.rfind(b"\n") + 1 if data else len(text)
-                text, pending = text[:cut], text[cut:]
-                try:
-                    block = _lines(text.decode("utf-8"))
-                except UnicodeDecodeError:
-                    return frame, line
-                lines = pa.concat_arrays([carry, block]) if len(carry) else block
-                try:
-                    frames, info, body_ids, values, used, empty = _parse_frames(
-                        lines, frame, self.n_frames
-                    )
-                except (_NotClean, pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
-                    return frame, line
-                self.report.records += used[1]
-                if empty:
-                    self.report.dropped["frame with no body"] += empty
-                for start in range(0, len(frames), self.batch_rows):
-                    stop = start + self.batch_rows
-                    yield self._build(frames[start:stop], info[start:stop], body_ids[start:stop],
-                                      values[start:stop])  # fmt: skip
-                frame += used[1]
-                line += used[0]
-                self.line_no = line - 1
-                carry = lines.slice(used[0])
-                if not data:
-                    break
+        carry: pa.Array = pa.array([], pa.string())
+        for text, _ in self.whole_line_blocks(skip_first_line=True):
+            try:
+                block = _lines(text.decode("utf-8"))
+            except UnicodeDecodeError:
+                return frame, line
+            lines = pa.concat_arrays([carry, block]) if len(carry) else block
+            try:
+                frames, info, body_ids, values, used, empty = _parse_frames(
+                    lines, frame, self.n_frames
+                )
+            except (_NotClean, pa.ArrowInvalid, pa.ArrowTypeError, ValueError):
+                return frame, line
+            self.report.records += used[1]
+            if empty:
+                self.report.dropped["frame with no body"] += empty
+            for start in range(0, len(frames), self.batch_rows):
+                stop = start + self.batch_rows
+                yield self._build(frames[start:stop], info[start:stop], body_ids[start:stop],
+                                  values[start:stop])  # fmt: skip
+            frame += used[1]
+            line += used[0]
+            self.line_no = line - 1
+            carry = lines.slice(used[0])
         if frame < self.n_frames or any(pc.utf8_trim_whitespace(carry).to_pylist()):
             return frame, line  # truncated, or data after the last frame: the line path says
         self._fast_complete = True
@@ -291,7 +281,6 @@ class NtuReader(TextReader):
                 )
 
 
-_FAST_BLOCK = 1 << 22  # bytes of text the fast path parses at a time
 
 
 def _lines(text: str) -> pa.Array:
