@@ -67,7 +67,15 @@ import numpy as np
 from converters.schema import TRACKED
 from converters.skeletons import SkeletonModel
 from kinlog.errors import KinlogError
-from kinlog.session.posegraph import Link, bootstrap, fit_moments, refine, residuals
+from kinlog.session.posegraph import (
+    Link,
+    apply,
+    bootstrap,
+    fit_moments,
+    kabsch,
+    refine,
+    residuals,
+)
 from kinlog.session.spacetime import ShiftScan, candidate_shifts, scan_shifts, truncated_cost
 from kinlog.session.sync import SAFE_NS
 
@@ -294,22 +302,6 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
     """The angle of a rotation matrix, degrees (0 for the identity)."""
     cos = np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0)
     return float(np.degrees(np.arccos(cos)))
-
-
-def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The 4x4 rigid transform (no scale) minimising ||T src - dst||^2 over (n, 3) points."""
-    mean_src, mean_dst = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - mean_src).T @ (dst - mean_dst))
-    flip = np.sign(np.linalg.det(vt.T @ u.T))  # a reflection is not a pose
-    rotation = vt.T @ np.diag([1.0, 1.0, flip]) @ u.T
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rotation, mean_dst - rotation @ mean_src
-    return out
-
-
-def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``transform`` (4x4) applied to points (..., 3)."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 def facing(points: np.ndarray, skeleton: SkeletonModel) -> np.ndarray:

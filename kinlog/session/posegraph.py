@@ -41,6 +41,22 @@ class Link:
     frame: np.ndarray
 
 
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform (no scale) minimising ||T src - dst||^2 over (n, 3) points."""
+    mean_src, mean_dst = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - mean_src).T @ (dst - mean_dst))
+    flip = np.sign(np.linalg.det(vt.T @ u.T))  # a reflection is not a pose
+    rotation = vt.T @ np.diag([1.0, 1.0, flip]) @ u.T
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, mean_dst - rotation @ mean_src
+    return out
+
+
+def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``transform`` (4x4) applied to points (..., 3)."""
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
 def weighted_kabsch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """The 4x4 rigid transform minimising sum w ||T src - dst||^2 over (n, 3) points."""
     total = max(float(weight.sum()), 1e-12)
@@ -52,10 +68,6 @@ def weighted_kabsch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray) -> np.
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = rotation, mean_dst - rotation @ mean_src
     return out
-
-
-def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 def _change(a: np.ndarray, b: np.ndarray) -> float:
@@ -134,7 +146,7 @@ def refine(
 
 def residuals(poses: dict[int, np.ndarray], link: Link) -> np.ndarray:
     """(P,) distance between a link's correspondences once both are placed by ``poses``."""
-    return np.linalg.norm(_apply(poses[link.a], link.dst) - _apply(poses[link.b], link.src),
+    return np.linalg.norm(apply(poses[link.a], link.dst) - apply(poses[link.b], link.src),
                           axis=1)  # fmt: skip
 
 
