@@ -47,10 +47,6 @@ class SessionBlock:
         """Grid indices of the block's frames."""
         return range(self.start, self.start + len(self))
 
-    def stacked(self, method: str, name: str) -> np.ndarray:
-        """One result field of ``method`` over the block, with a leading frame axis."""
-        return np.asarray(getattr(self.arrays[method], name))
-
     @cached_property
     def groups(self) -> list[FrameGroup]:
         """The observations one `FrameGroup` per frame (views into `observations`), built on
