@@ -202,33 +202,10 @@ class BlockResult(NamedTuple):
         return int(self.t_ns.shape[0])
 
     def frame(self, k: int) -> StepResult:
-        """Frame ``k`` as a `StepResult` whose arrays are views into this block."""
-        return StepResult(
-            t_ns=int(self.t_ns[k]),
-            dt_s=float(self.dt_s[k]),
-            d2=self.d2[k],
-            likelihood=self.likelihood[k],
-            vote=self.vote[k],
-            likelihood_noise=self.likelihood_noise[k],
-            noise=self.noise[k],
-            fast=self.fast[k],
-            theta=self.theta[k],
-            swapped=self.swapped[k],
-            fused_measurement=self.fused_measurement[k],
-            fused_noise=self.fused_noise[k],
-            innovation=self.innovation[k],
-            position=self.position[k],
-            velocity=self.velocity[k],
-            position_variance=self.position_variance[k],
-            velocity_variance=self.velocity_variance[k],
-            position_velocity_covariance=self.position_velocity_covariance[k],
-            reinitialised=self.reinitialised[k],
-            process_noise=self.process_noise[k],
-            recovered=self.recovered[k],
-            predicted=self.predicted[k],
-            bone_length=self.bone_length[k],
-            mirror_recovered=self.mirror_recovered[k],
-        )
+        """Frame ``k`` as a `StepResult` whose arrays are views into this block (every field
+        after t_ns and dt_s by its name, as `frame_arrays` gives them for all frames)."""
+        views = {name: getattr(self, name)[k] for name in self._fields[2:]}
+        return StepResult(t_ns=int(self.t_ns[k]), dt_s=float(self.dt_s[k]), **views)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         """Every field by name."""
