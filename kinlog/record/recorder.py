@@ -295,15 +295,27 @@ class Recorder:
     # -- streaming ----------------------------------------------------------------------
     def run(self) -> int:
         """Fuse with every method, logging a chunk at a time; returns frames logged."""
-        queue, logged = RowQueue(), 0
-        for block in self.session.run(self.options.methods, self.options.config, self.plan):
-            queue.put(self._logged(block))
-            del block  # the fields not logged go now, not when the next block is fused
-            while len(queue) >= CHUNK_FRAMES:
-                logged += self._flush(queue.take(CHUNK_FRAMES))
-        logged += self._flush(queue.take())
+        blocks = self.session.run(self.options.methods, self.options.config, self.plan)
+        logged = self._stream(blocks, self._logged, self._flush)
         self._log_mocap()
         return logged
+
+    def _stream(
+        self,
+        blocks: Iterable[SessionBlock],
+        select: Callable[[SessionBlock], dict[str, np.ndarray]],
+        flush: Callable[[dict[str, np.ndarray]], int],
+    ) -> int:
+        """Each block's ``select``ed arrays (its logged rows only) regrouped into chunks of
+        ``CHUNK_FRAMES`` rows, each handed to ``flush``; returns the rows flushed."""
+        queue, logged = RowQueue(), 0
+        for block in blocks:
+            rows = self._kept_rows(block)
+            queue.put({name: values[rows] for name, values in select(block).items()})
+            del block  # the fields not logged go now, not when the next block is fused
+            while len(queue) >= CHUNK_FRAMES:
+                logged += flush(queue.take(CHUNK_FRAMES))
+        return logged + flush(queue.take())
 
     def _kept_rows(self, block: SessionBlock) -> slice | np.ndarray:
         """The rows of ``block`` that are logged: every ``decimate``-th grid frame."""
@@ -311,43 +323,42 @@ class Recorder:
             return slice(None)
         return np.flatnonzero(np.asarray(block.frames) % self.options.decimate == 0)
 
-    def _logged(self, block: SessionBlock) -> dict[str, np.ndarray]:
-        """What `_flush` logs of ``block``, by name, for its logged frames only: grid index,
-        time, every sensor's observations, each method's estimate and the primary method's
-        trust and (with diagnostics) every logged intermediate."""
+    @staticmethod
+    def _observed(block: SessionBlock) -> dict[str, np.ndarray]:
+        """The block's grid index, time and every sensor's observations, by name."""
         obs = block.observations
-        arrays = {"frame": np.arange(block.start, block.start + len(block)), "t_ns": obs.t_ns,
-                  "positions": obs.positions, "valid": obs.valid}  # fmt: skip
+        return {"frame": np.arange(block.start, block.start + len(block)), "t_ns": obs.t_ns,
+                "positions": obs.positions, "valid": obs.valid}  # fmt: skip
+
+    def _logged(self, block: SessionBlock) -> dict[str, np.ndarray]:
+        """What `_flush` logs of ``block``, by name: grid index, time, every sensor's
+        observations, each method's estimate and the primary method's trust and (with
+        diagnostics) every logged intermediate."""
+        arrays = self._observed(block)
         primary = block.arrays[self.options.methods[0]]
         names = PRIMARY_FIELDS + (DIAGNOSTIC_FIELDS if self.options.diagnostics else ())
         arrays |= {f"primary.{name}": getattr(primary, name) for name in names}
         if self.options.diagnostics:
-            arrays["tracking_state"] = obs.tracking_state
+            arrays["tracking_state"] = block.observations.tracking_state
         arrays |= {f"{m}.position": block.arrays[m].position for m in self.options.methods}
-        rows = self._kept_rows(block)
-        return {name: values[rows] for name, values in arrays.items()}
+        return arrays
 
     def run_other_body(self, body: int) -> None:
         """Another person in the scene: the primary method's fused skeleton at
         ``world/fused/body_<id>/skeleton`` and each sensor's view of that person at
         ``world/<sensor>/body_<id>/skeleton`` (diagnostics and errors stay the subject's)."""
-        plan = self.session.plan(body)
         method = self.options.methods[0]
-        queue = RowQueue()
-        for block in self.session.run(method, self.options.config, plan):
-            obs, rows = block.observations, self._kept_rows(block)
-            arrays = {"frame": np.arange(block.start, block.start + len(block)),
-                      "t_ns": obs.t_ns, "positions": obs.positions, "valid": obs.valid,
-                      "estimate": block.arrays[method].position}  # fmt: skip
-            queue.put({name: values[rows] for name, values in arrays.items()})
-            del block, arrays  # the fields not logged go now, not when the next block is fused
-            while len(queue) >= CHUNK_FRAMES:
-                self._flush_body(body, queue.take(CHUNK_FRAMES))
-        self._flush_body(body, queue.take())
 
-    def _flush_body(self, body: int, chunk: dict[str, np.ndarray]) -> None:
+        def select(block: SessionBlock) -> dict[str, np.ndarray]:
+            return self._observed(block) | {"estimate": block.arrays[method].position}
+
+        blocks = self.session.run(method, self.options.config, self.session.plan(body))
+        self._stream(blocks, select, lambda chunk: self._flush_body(body, chunk))
+
+    def _flush_body(self, body: int, chunk: dict[str, np.ndarray]) -> int:
+        """Log one chunk of another body's frames (`run_other_body`); returns its rows."""
         if not chunk:
-            return
+            return 0
         index = self._indexes(chunk["frame"], chunk["t_ns"])
         positions = chunk["positions"]
         observed = chunk["valid"] & finite_xyz(positions)
@@ -359,6 +370,7 @@ class Recorder:
         path = f"world/fused/body_{body}/skeleton"
         hide_labels(self.rec, path, style.FUSED_RADIUS)
         self._send_skeleton(path, index, estimate, finite_xyz(estimate), 100)
+        return len(estimate)
 
     def _indexes(self, frames: np.ndarray | None, t_ns: np.ndarray) -> list[rr.TimeColumn]:
         return time_indexes(frames, t_ns, self.plan.grid.anchor_ns)
