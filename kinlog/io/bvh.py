@@ -51,7 +51,6 @@ from pathlib import Path
 import numpy as np
 
 from converters.arrow_file import atomic_path
-from converters.bvh import axis_rotation
 from converters.errors import ConversionError
 from converters.schema import orientations_array, take_rows
 from converters.skeletons import KINECT_V2, joint_map
@@ -468,10 +467,3 @@ def _write_bvh(path: Path, skeleton: BvhSkeleton, chunks: Iterable[np.ndarray], 
                 fh.writelines(" ".join(row) + "\n" for row in rows.tolist())
     except OSError as err:
         raise ConversionError(path, f"cannot write: {err.strerror or err}") from err
-
-
-def local_rotation(angles_deg: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) Rz Rx Ry of (F, 3) angles (z, x, y) in degrees: the inverse of
-    :func:`euler_zxy`, as a BVH reader composes ``Zrotation Xrotation Yrotation``."""
-    z, x, y = np.radians(angles_deg).T
-    return axis_rotation(2, z) @ axis_rotation(0, x) @ axis_rotation(1, y)

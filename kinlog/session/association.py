@@ -573,9 +573,3 @@ def _numbered(
     for t, label in zip(tracks, label_of.tolist(), strict=True):
         observations[label] += t.rows
     return Association(labels, observations)
-
-
-def associate_each(sensors: list[SensorRows]) -> Association:
-    """Uncalibrated: every sensor in a frame of its own (see the module docstring)."""
-    return associate([SensorRows(s.name, s.frame, s.body, s.torso, i)
-                      for i, s in enumerate(sensors)], 1 / 30)  # fmt: skip

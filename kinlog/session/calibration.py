@@ -488,17 +488,6 @@ def _ransac(src: list[np.ndarray], dst: list[np.ndarray], mask: list[np.ndarray]
     return best
 
 
-def _inlier_frames(
-    transform: np.ndarray, src: np.ndarray, dst: np.ndarray, config: CalibrationConfig
-) -> np.ndarray:
-    """Frames whose median joint residual is under ``inlier_m`` (more than half of the
-    joints used closer than that; counting is faster than a median)."""
-    with np.errstate(invalid="ignore"):
-        residual = _residuals(transform, src, dst)
-    close = (residual < config.inlier_m).sum(axis=1)
-    return 2 * close > np.isfinite(residual).sum(axis=1)
-
-
 def _opposite_facing(
     transform: np.ndarray, src: np.ndarray, dst: np.ndarray, skeleton: SkeletonModel
 ) -> np.ndarray:

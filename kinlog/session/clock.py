@@ -140,11 +140,3 @@ def offset_candidates(ref: tuple[np.ndarray, np.ndarray], other: tuple[np.ndarra
         offset, pairs = refine_offset(ref[0], other[0], coarse)
         out.append(OffsetEstimate(coarse, offset, correlation, pairs))
     return out
-
-
-def estimate_offset(ref: tuple[np.ndarray, np.ndarray],
-                    other: tuple[np.ndarray, np.ndarray]) -> OffsetEstimate:  # fmt: skip
-    """Coarse then refined offset of ``other`` relative to ``ref`` (times, speeds each)."""
-    coarse, correlation = coarse_offset(ref, other)
-    offset, pairs = refine_offset(ref[0], other[0], coarse)
-    return OffsetEstimate(coarse, offset, correlation, pairs)
