@@ -32,9 +32,9 @@ Messages decode with the ROS 1 Noetic or ROS 2 Humble type store; types it lacks
 tfMessage`` and ``tf2_msgs/TFMessage`` in ROS 1, any custom type) are registered from the
 definitions stored in the bag.
 
-The package splits the job: :mod:`~converters.rosbag.bags` (sniffing, opening, damaged-bag
-errors), :mod:`~converters.rosbag.mapping` (mapping TOMLs), :mod:`~converters.rosbag.messages`
-(tf skeletons, markers, poses -> rows) and :mod:`~converters.rosbag.reader` (the reader).
+The package splits the job: :mod:`~converters.rosbag.bags` (sniffing, opening),
+:mod:`~converters.rosbag.mapping` (mapping TOMLs), :mod:`~converters.rosbag.messages` (tf
+skeletons, markers, poses -> rows) and :mod:`~converters.rosbag.reader` (the reader).
 """
 
 from converters.rosbag.bags import (

@@ -1,19 +1,15 @@
-"""Bag files themselves: what they are (sniffing), opening them through rosbags, and the
-errors a damaged bag raises."""
+"""Bag files themselves: what they are (sniffing) and opening them through rosbags, a bag
+that cannot be opened refused as one `ConversionError`."""
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.rosbag1 import ReaderError as Ros1ReaderError
-from rosbags.rosbag2 import ReaderError as Ros2ReaderError
-from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, TypesysError, get_typestore
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 from converters.errors import ConversionError
 from converters.kinlog_mcap import mcap_profile
@@ -33,25 +29,6 @@ AZURE_DEPTH_FRAME = "depth_camera_link"
 _MARKER_ADD = 0
 _MAX_TF_DEPTH = 64  # deeper chains are cycles in a damaged tree
 _KINDS = {MARKER_ARRAY: "markers", POSE_ARRAY: "poses", **{t: "tf" for t in TF_TYPES}}
-# What a damaged bag raises from rosbags and the decompressors under it (lz4: RuntimeError).
-_BAG_ERRORS = (
-    AnyReaderError,
-    Ros1ReaderError,
-    Ros2ReaderError,
-    SerdeError,
-    TypesysError,
-    OSError,
-    EOFError,
-    RuntimeError,
-    struct.error,
-    IndexError,
-    ValueError,
-    KeyError,
-    AssertionError,  # rosbags' ROS 1 reader asserts on damaged records
-    OverflowError,
-    MemoryError,  # a damaged length field asks for gigabytes
-    UnicodeDecodeError,
-)
 """The exceptions seen from damaged bags in the fuzz campaign; sqlite (apsw.CorruptError)
 and decompressor errors share no base with them, so the reader catches any ``Exception``
 from rosbags and names these as the known ones."""

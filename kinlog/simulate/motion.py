@@ -123,11 +123,6 @@ def place(positions: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # BVH joint names -> Kinect v2
 
-# The name rules live in kinlog.simulate.rigs (per rig family); these names stay for callers.
-_CANDIDATES = GENERIC
-_REQUIRED = REQUIRED
-_side_and_part = side_and_part
-
 
 def _kinect_names(base: str) -> list[tuple[str, str | None]]:
     """The Kinect v2 joint name(s) of a side-less base name, with their side."""
