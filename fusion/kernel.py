@@ -13,6 +13,9 @@ strict build) and give the ``default`` kernel about 5-10 % more frames/s. The fl
 would assume no NaN or infinity (``nnan``, ``ninf``, numba's ``fastmath=True``) are not used:
 NaN marks every missing value here, and ``math.isfinite`` tests must keep working.
 
+Threads. The block kernels and the smoother (``@njit(..., nogil=True)``) release the GIL while
+they run: the recorder fuses the next block in a background thread while it logs this one.
+
 Conventions. Nopython mode throughout (no object mode), in fixed types: float64 coordinates,
 int64 times in ns, uint8 tracking states, bool masks. The inputs come in a
 `fusion.block.FrameBlock`, the outputs go to a `fusion.block.BlockResult` (frame ``k`` of the
@@ -688,7 +691,7 @@ def behind_observed_facing(facing: np.ndarray, sensor: np.ndarray) -> bool:
 # The proposed method, frame by frame.
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def fusion_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -707,7 +710,7 @@ def fusion_block(
         fusion_frame(frames, k, first + k, cfg, rig, state, out, scratch)
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def frame_scratch(n_sensors: int, n_joints: int) -> tuple[np.ndarray, ...]:
     """Per-frame working arrays, allocated once per block: the previous posterior (J, 3), the
     observation mask as reported and as relabelled (S, J), fresh (J,), moved votes (S, J), the
@@ -984,7 +987,7 @@ def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
         out.process_noise[o, j] = out.bone_length[o, j] = NAN
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def raw_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1031,7 +1034,7 @@ def raw_block(
             out.reinitialised[o, j] = False
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def centre_kf_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1069,7 +1072,7 @@ def centre_kf_block(
             out.predicted[o, j] = state.initialised[j] and not seen
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def gated_block(
     frames: FrameBlock,
     cfg: KernelParams,
@@ -1148,7 +1151,7 @@ def gated_block(
 # costs more than a frame's fusion. Same classes both ways, so the fields keep their names.
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def run_fusion(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1168,7 +1171,7 @@ def run_fusion(
     )
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def run_raw(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1188,7 +1191,7 @@ def run_raw(
     )
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def run_centre_kf(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1208,7 +1211,7 @@ def run_centre_kf(
     )
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def run_gated(
     frames: tuple[np.ndarray, ...],
     cfg: tuple[Any, ...],
@@ -1233,7 +1236,7 @@ def run_gated(
 # projection of the smoothed track.
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def project_track(
     position: np.ndarray,
     velocity: np.ndarray,
@@ -1258,7 +1261,7 @@ def project_track(
                       gain, chain, named_rig, params)  # fmt: skip
 
 
-@njit(cache=True, fastmath=FAST_MATH)
+@njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def rts_smooth(history: History, constant_velocity: bool) -> None:
     """Smooth the forward posteriors of ``history`` (a `fusion.block.History`: position,
     velocity (K, J, 3), pp, pv, vv (K, J), dt_s (K,), restarted (K, J)) in place, backwards:

@@ -4,6 +4,8 @@ the filter state it carries, behind the two entry points, ``step`` and ``run_blo
 from __future__ import annotations
 
 import importlib
+import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -42,6 +44,63 @@ STEP_POOL_FRAMES = 32
 costs more than fusing a frame, so `step` fills row i of a 32-frame `BlockResult` and returns
 views of it. Each result owns its row alone (no row is ever written twice); a result kept
 keeps its pool (about 0.3 MB for 5 sensors x 25 joints) alive."""
+
+
+def _references(records: Records) -> list[int]:
+    """``sys.getrefcount`` of every array of ``records``, as seen from here."""
+    return [sys.getrefcount(array) for array in records]
+
+
+_HELD_ALONE = _references((np.empty(0),))[0]
+"""What `_references` gives for an array that only its tuple holds."""
+
+
+class OutputPool:
+    """Output arrays of `KernelMethod.run_block`, written again once nobody holds them.
+
+    Why: a session's blocks are fused, logged and dropped one after another, and fresh arrays
+    (about 9 MB a block of 1024 frames with 5 sensors and 25 joints) are fresh pages to the
+    operating system, which faults and zeroes each one on its first write: about a tenth of
+    the kernel's time. Reuse is decided by reference count, so it is safe: a result, a view
+    of it or an Arrow array on its buffer holds a reference to the arrays it came from, and
+    arrays still referenced anywhere are never handed out again. One pool serves the whole
+    process (every method of a session, and the many methods and sessions of ``tune`` and
+    ``curate``). It keeps track of at most ``max_bytes`` of arrays, in use or not, and lets
+    the least recently handed out go past that: what it holds beyond what its callers hold
+    is at most that much, and as long as a pipeline's blocks in flight fit, no block of it
+    is fresh after the first few."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._held: list[Records] = []  # least recently handed out first
+        self._lock = threading.Lock()
+
+    def take(self, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
+        """A `BlockResult` to fill for ``n_frames`` frames: the first rows of arrays no one
+        else holds, of the same sensors and joints and at least as many frames (the most
+        recently used such, the likeliest still in the CPU's cache), else fresh ones."""
+        with self._lock:
+            for i in range(len(self._held) - 1, -1, -1):
+                held = self._held[i]
+                frames, sensors, joints = held[2].shape  # d2: (n, S, J)
+                if (
+                    frames >= n_frames
+                    and (sensors, joints) == (n_sensors, n_joints)
+                    and max(_references(held)) <= _HELD_ALONE
+                ):
+                    self._held.append(self._held.pop(i))
+                    return BlockResult(*(array[:n_frames] for array in held))
+            fresh = BlockResult.empty(n_frames, n_sensors, n_joints)
+            self._held.append(tuple(fresh))
+            while sum(a.nbytes for held in self._held for a in held) > self.max_bytes:
+                del self._held[0]
+            return BlockResult(*fresh)
+
+
+OUTPUTS = OutputPool(max_bytes=64 * 2**20)
+"""The process's `OutputPool`: room for seven blocks of 1024 frames of 5 sensors and 25
+joints: the three methods of a recording, for the block being logged and the one fused
+ahead of it."""
 
 
 class KernelMethod:
@@ -105,9 +164,9 @@ class KernelMethod:
 
     def run_block(self, block: FrameBlock) -> BlockResult:
         """Fuse the frames of ``block`` in order, advancing the state to its last frame; every
-        intermediate of every frame, in fresh arrays."""
+        intermediate of every frame, in arrays no other live object shares (`OUTPUTS`)."""
         block = checked_block(block, self.n_sensors, self.n_joints)
-        out = BlockResult.empty(block.n_frames, self.n_sensors, self.n_joints)
+        out = OUTPUTS.take(block.n_frames, self.n_sensors, self.n_joints)
         self._kernel(tuple(block), *self._fixed, tuple(out), 0)
         return out
 

@@ -1,11 +1,16 @@
 """The array-native session pipeline: `Session.run`'s blocks equal every method stepped frame
 by frame (the smoother's estimate replaced per frame), whatever the block size; the per-frame
-views equal the arrays; `RowQueue` regroups blocks into exact chunks; the fast paths
+views equal the arrays; `RowQueue` regroups blocks into exact chunks; `ahead` makes them in a
+thread of its own, in order, never more than its depth ahead; the fast paths
 (`finite_xyz`, a one-to-one joint map, the size report from the footer) say what the slow
 ones say."""
 
 from __future__ import annotations
 
+import itertools
+import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +19,9 @@ import rerun.chunk as rrc
 import tomli_w
 
 from fusion import BlockResult, SmoothingMethod, StepResult
+from kinlog.errors import KinlogError
 from kinlog.record.recorder import RecordOptions, record_session, size_report
-from kinlog.session.blocks import RowQueue, finite_xyz
+from kinlog.session.blocks import RowQueue, ahead, finite_xyz
 from kinlog.session.directory import create_session, open_session
 from kinlog.session.markers import apply_weights
 from kinlog.simulate.samples import wave_motion, write_kinect_csv
@@ -159,3 +165,58 @@ def test_size_report_reads_the_footer_and_falls_back_to_the_chunks(
     assert set(decoded) == set(footer) == set(chunks)
     for family, size in decoded.items():
         assert size < footer[family] <= 1.1 * size + 8192 * chunks[family], family
+
+
+def test_ahead_gives_every_item_in_order_the_first_from_the_callers_thread() -> None:
+    threads: list[int] = []
+
+    def items() -> Iterator[int]:
+        for i in range(50):
+            threads.append(threading.get_ident())
+            yield i
+
+    assert list(ahead(items())) == list(range(50))
+    assert threads[0] == threading.get_ident()  # start-up checks and warnings reach the caller
+    assert set(threads[1:]) and threading.get_ident() not in threads[1:]
+
+
+@pytest.mark.parametrize("depth", [1, 2])
+def test_ahead_makes_at_most_depth_items_ahead_of_the_one_held(depth: int) -> None:
+    made = [0]
+
+    def items() -> Iterator[int]:
+        for i in range(20):
+            made[0] += 1
+            yield i
+
+    for held, item in enumerate(ahead(items(), depth)):
+        time.sleep(0.01)  # time for the producer to run as far ahead as it may
+        assert item == held
+        assert made[0] <= held + 1 + depth
+
+
+def test_ahead_raises_the_producers_error_at_its_item_and_stops_when_left() -> None:
+    def failing() -> Iterator[int]:
+        yield 0
+        yield 1
+        raise KinlogError("bad record 2")
+
+    seen = []
+    with pytest.raises(KinlogError, match="bad record 2"):
+        for item in ahead(failing()):
+            seen.append(item)
+    assert seen == [0, 1]
+
+    closed = threading.Event()
+
+    def endless() -> Iterator[int]:
+        try:
+            yield from itertools.count()
+        finally:
+            closed.set()
+
+    for item in ahead(endless()):
+        if item == 3:
+            break
+    assert closed.is_set()  # the generator was closed, in its thread, before the loop went on
+    assert not [t for t in threading.enumerate() if t.name == "kinlog-ahead"]

@@ -11,9 +11,12 @@ them.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import queue
+import threading
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TypeVar
 
 import numpy as np
 
@@ -120,6 +123,78 @@ class RowQueue:
         if len(taken) == 1:
             return taken[0]
         return {k: np.concatenate([p[k] for p in taken]) for k in taken[0]}
+
+
+Item = TypeVar("Item")
+
+_DONE = object()
+"""What the producer thread of `ahead` queues after the last item."""
+
+
+def ahead(items: Iterator[Item], depth: int = 1) -> Iterator[Item]:
+    """``items`` in their order, each made in a background thread while the caller works on
+    the one before: at most ``depth`` items are made ahead of the one the caller holds, so
+    memory stays that of ``depth + 1`` items.
+
+    Why: a session's blocks are gathered with numpy and fused by kernels that release the
+    GIL, so on a machine with two cores the next block is read and fused while the recorder
+    builds and sends the Rerun columns of this one. The first item is made in the caller's
+    thread, so what a pipeline checks and warns about on start-up reaches the caller as
+    before; an exception of the producer is raised in the caller at the item it stopped at,
+    and leaving the loop early (``break``, an error, Ctrl-C) stops the producer after the
+    item it is making."""
+    try:
+        first = next(items)
+    except StopIteration:
+        return
+    made: queue.SimpleQueue[object] = queue.SimpleQueue()
+    room = threading.Semaphore(depth)  # one permit per item made and not yet taken
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            while not stop.is_set():
+                if not room.acquire(timeout=0.1):
+                    continue
+                if stop.is_set():
+                    break
+                item = next(items, _DONE)
+                made.put(item)
+                if item is _DONE:
+                    break
+                del item
+        except BaseException as error:
+            made.put(_Failed(error))
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()  # a generator's own clean-up, in the thread that ran it
+
+    producer = threading.Thread(target=produce, name="kinlog-ahead", daemon=True)
+    producer.start()
+    try:
+        yield first
+        del first
+        while True:
+            item = made.get()
+            room.release()
+            if item is _DONE:
+                return
+            if isinstance(item, _Failed):
+                raise item.error
+            yield item  # type: ignore[misc]
+            del item
+    finally:
+        stop.set()
+        room.release()
+        producer.join()
+
+
+@dataclass(frozen=True)
+class _Failed:
+    """The exception that ended `ahead`'s producer thread, for the caller to raise."""
+
+    error: BaseException
 
 
 def finite_xyz(points: np.ndarray) -> np.ndarray:
