@@ -5,8 +5,12 @@ NaN for the intermediates they do not compute (no vote: 0; not fast, not swapped
 from __future__ import annotations
 
 import dataclasses
+import math
+from types import MappingProxyType
 
-from fusion.block import Rig, kernel_params
+import numpy as np
+
+from fusion.block import BlockResult, Rig, kernel_params
 from fusion.chisquare import chi_square_3_quantile
 from fusion.config import FusionConfig
 from fusion.errors import FusionError
@@ -14,6 +18,25 @@ from fusion.runner import KernelMethod
 
 _CENTRE, _AVERAGE, _CONFIDENCE = 0, 1, 2
 """``raw_weighting`` of `fusion.kernel.raw_block`: which raw combination."""
+
+
+RAW_COMPUTED = ("t_ns", "dt_s", "position", "fused_measurement")
+"""The result fields a raw baseline computes (`fusion.kernel.raw_block`)."""
+
+
+def _absent_value(array: np.ndarray) -> object:
+    """What a field holds where nothing computes it: NaN, 0 (votes) or False (flags)."""
+    kind = array.dtype.kind
+    return math.nan if kind == "f" else False if kind == "b" else 0
+
+
+RAW_ABSENT = MappingProxyType({
+    name: _absent_value(array)
+    for name, array in BlockResult.empty(0, 1, 1)._asdict().items()
+    if name not in RAW_COMPUTED
+})  # fmt: skip
+"""Every other field, with its value: a raw baseline's results hold read-only constants there
+(`BlockResult.empty`), which cost a recording's blocks no memory and the kernel no time."""
 
 
 def _checked_reference(reference: int, n_sensors: int) -> int:
@@ -32,7 +55,7 @@ class _RawBaseline(KernelMethod):
     ) -> None:
         params = kernel_params(config, reference=reference, raw_weighting=weighting)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, "run_raw", params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_raw", params, rig, RAW_ABSENT)
 
 
 class Centre(_RawBaseline):

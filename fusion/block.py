@@ -9,7 +9,7 @@ they are, fields by name; the methods on them run in Python only.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -110,10 +110,19 @@ def fixed_type(array: np.ndarray, dtype: type) -> np.ndarray:
     return np.array(array, dtype=dtype, order="C")
 
 
+def constant(like: np.ndarray, value: object) -> np.ndarray:
+    """A read-only array of ``like``'s shape and type holding ``value`` everywhere, in the
+    memory of one element (all strides 0): an intermediate a method does not compute. Writing
+    into it raises."""
+    return np.broadcast_to(np.array(value, dtype=like.dtype), like.shape)
+
+
 class BlockResult(NamedTuple):
     """Every intermediate of a block of n frames, by name: the fields of `StepResult`, each with
     a leading frame axis (shapes: n frames, S sensors, J joints; see `StepResult` for what
-    each means). Every array is fresh per block; `frame` views one frame as a `StepResult`."""
+    each means). No other live result shares an array with it (`fusion.runner.OutputPool`),
+    except the read-only constant arrays of the intermediates a method does not compute
+    (`absent`); `frame` views one frame as a `StepResult`."""
 
     t_ns: np.ndarray
     """(n,) int64."""
@@ -165,8 +174,22 @@ class BlockResult(NamedTuple):
     """(n, J) bool."""
 
     @classmethod
-    def empty(cls, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
-        """Uninitialised arrays for the kernel to fill (it writes every entry)."""
+    def empty(
+        cls, n_frames: int, n_sensors: int, n_joints: int,
+        absent: Mapping[str, object] | None = None,
+    ) -> BlockResult:  # fmt: skip
+        """Uninitialised arrays for the kernel to fill (it writes every entry of every field),
+        but for the fields named in ``absent``, which a method does not compute: those are
+        its value (NaN, 0 or False) as a read-only constant array of the field's shape and
+        type, which takes no memory and no time to fill (`constant`)."""
+        fresh = cls._empty(n_frames, n_sensors, n_joints)
+        if not absent:
+            return fresh
+        return fresh._replace(**{name: constant(getattr(fresh, name), absent[name])
+                                 for name in absent})  # fmt: skip
+
+    @classmethod
+    def _empty(cls, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
         per_observation = (n_frames, n_sensors, n_joints)
         per_joint, per_joint_3d = (n_frames, n_joints), (n_frames, n_joints, 3)
         return cls(

@@ -1000,14 +1000,15 @@ def raw_block(
     into the estimate without a filter. Joint j's estimate is sum w_i z_i / sum w_i over its
     observations, NaN where no weight: ``centre`` w = 1 for the reference sensor only,
     ``average`` w = 1, ``confidence_average`` w = confidence_weight_tracked or, inferred,
-    confidence_weight_inferred. ``cfg.raw_weighting`` picks: 0 centre, 1 average, 2 confidence."""
+    confidence_weight_inferred. ``cfg.raw_weighting`` picks: 0 centre, 1 average, 2 confidence.
+    Only the times, the estimate and the fused measurement (the same) are written: every other
+    field of ``out`` is a read-only constant (`fusion.baselines.RAW_ABSENT`)."""
     n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
     mean = np.empty(3)
     for k in range(frames.t_ns.shape[0]):
         o = first + k
         out.t_ns[o] = frames.t_ns[k]
         out.dt_s[o] = measured_dt(state.clock, frames.t_ns[k], cfg.nominal_dt_s)
-        no_scores(out, o, False)
         for j in range(n_joints):
             total = 0.0
             mean[:] = 0.0
@@ -1028,10 +1029,6 @@ def raw_block(
             for a in range(3):
                 value = mean[a] / total if total > 0.0 else NAN
                 out.position[o, j, a] = out.fused_measurement[o, j, a] = value
-                out.innovation[o, j, a] = out.velocity[o, j, a] = NAN
-            out.fused_noise[o, j] = out.position_variance[o, j] = NAN
-            out.velocity_variance[o, j] = out.position_velocity_covariance[o, j] = NAN
-            out.reinitialised[o, j] = False
 
 
 @njit(cache=True, fastmath=FAST_MATH, nogil=True)

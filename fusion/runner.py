@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -46,12 +46,12 @@ views of it. Each result owns its row alone (no row is ever written twice); a re
 keeps its pool (about 0.3 MB for 5 sensors x 25 joints) alive."""
 
 
-def _references(records: Records) -> list[int]:
-    """``sys.getrefcount`` of every array of ``records``, as seen from here."""
-    return [sys.getrefcount(array) for array in records]
+def _references(records: Records, indices: Sequence[int]) -> list[int]:
+    """``sys.getrefcount`` of the arrays ``records[i]``, ``i`` in ``indices``, seen from here."""
+    return [sys.getrefcount(records[i]) for i in indices]
 
 
-_HELD_ALONE = _references((np.empty(0),))[0]
+_HELD_ALONE = _references((np.empty(0),), (0,))[0]
 """What `_references` gives for an array that only its tuple holds."""
 
 
@@ -63,38 +63,50 @@ class OutputPool:
     operating system, which faults and zeroes each one on its first write: about a tenth of
     the kernel's time. Reuse is decided by reference count, so it is safe: a result, a view
     of it or an Arrow array on its buffer holds a reference to the arrays it came from, and
-    arrays still referenced anywhere are never handed out again. One pool serves the whole
-    process (every method of a session, and the many methods and sessions of ``tune`` and
-    ``curate``). It keeps track of at most ``max_bytes`` of arrays, in use or not, and lets
-    the least recently handed out go past that: what it holds beyond what its callers hold
-    is at most that much, and as long as a pipeline's blocks in flight fit, no block of it
-    is fresh after the first few."""
+    arrays still referenced anywhere are never handed out again (the read-only constants of
+    absent intermediates, `BlockResult.empty`, are never written, so they do not count). One
+    pool serves the whole process (every method of a session, and the many methods and
+    sessions of ``tune`` and ``curate``). It keeps track of at most ``max_bytes`` of arrays,
+    in use or not, and lets the least recently handed out go past that: what it holds beyond
+    what its callers hold is at most that much, and as long as a pipeline's blocks in flight
+    fit, no block of it is fresh after the first few."""
 
     def __init__(self, max_bytes: int) -> None:
         self.max_bytes = max_bytes
-        self._held: list[Records] = []  # least recently handed out first
+        self._held: list[tuple[tuple[int, int, tuple[str, ...]], Records, tuple[int, ...]]] = []
+        """Least recently handed out first: the sensors, joints and absent fields, the arrays
+        (`BlockResult` order) and the positions of those that are written."""
         self._lock = threading.Lock()
 
-    def take(self, n_frames: int, n_sensors: int, n_joints: int) -> BlockResult:
-        """A `BlockResult` to fill for ``n_frames`` frames: the first rows of arrays no one
-        else holds, of the same sensors and joints and at least as many frames (the most
-        recently used such, the likeliest still in the CPU's cache), else fresh ones."""
+    def take(
+        self, n_frames: int, n_sensors: int, n_joints: int,
+        absent: Mapping[str, object] | None = None,
+    ) -> BlockResult:  # fmt: skip
+        """A `BlockResult` to fill for ``n_frames`` frames (``absent`` as in
+        `BlockResult.empty`): the first rows of arrays no one else holds, of the same
+        sensors, joints and absent fields and at least as many frames (the most recently
+        used such, the likeliest still in the CPU's cache), else fresh ones."""
+        key = (n_sensors, n_joints, tuple(sorted(absent or ())))
         with self._lock:
             for i in range(len(self._held) - 1, -1, -1):
-                held = self._held[i]
-                frames, sensors, joints = held[2].shape  # d2: (n, S, J)
+                held_key, held, written = self._held[i]
                 if (
-                    frames >= n_frames
-                    and (sensors, joints) == (n_sensors, n_joints)
-                    and max(_references(held)) <= _HELD_ALONE
+                    held_key == key
+                    and held[0].shape[0] >= n_frames
+                    and max(_references(held, written)) <= _HELD_ALONE
                 ):
                     self._held.append(self._held.pop(i))
                     return BlockResult(*(array[:n_frames] for array in held))
-            fresh = BlockResult.empty(n_frames, n_sensors, n_joints)
-            self._held.append(tuple(fresh))
-            while sum(a.nbytes for held in self._held for a in held) > self.max_bytes:
+            fresh = BlockResult.empty(n_frames, n_sensors, n_joints, absent)
+            written = tuple(i for i, array in enumerate(fresh) if array.flags.writeable)
+            self._held.append((key, tuple(fresh), written))
+            while self._bytes() > self.max_bytes:
                 del self._held[0]
             return BlockResult(*fresh)
+
+    def _bytes(self) -> int:
+        """The bytes of the written arrays held."""
+        return sum(held[i].nbytes for _, held, written in self._held for i in written)
 
 
 OUTPUTS = OutputPool(max_bytes=64 * 2**20)
@@ -119,8 +131,12 @@ class KernelMethod:
         kernel: str,
         params: KernelParams,
         rig: Rig,
+        absent: Mapping[str, object] | None = None,
     ) -> None:
         self.config = config
+        self.absent = dict(absent or {})
+        """The result fields the kernel does not compute, with their value (NaN, 0, False):
+        read-only constants in every result (`BlockResult.empty`)."""
         self.n_sensors, self.n_joints = n_sensors, n_joints
         self._state = FilterState.start(config, n_joints)
         self.params = params
@@ -131,7 +147,7 @@ class KernelMethod:
         """The entry of `fusion.kernel` named ``kernel``."""
         self._fixed = (tuple(params), tuple(rig), tuple(self._state))
         """The records that do not change between calls, as the kernel takes them."""
-        self._pool = BlockResult.empty(0, n_sensors, n_joints)
+        self._pool = BlockResult.empty(0, n_sensors, n_joints, self.absent)
         self._pool_records: Records = tuple(self._pool)
         self._pool_rows: list[dict[str, np.ndarray]] = []
         self._pool_used = 0
@@ -153,7 +169,9 @@ class KernelMethod:
             valid=fixed_type(group.valid, np.bool_)[None],
         )
         if self._pool_used == self._pool.n_frames:
-            self._pool = BlockResult.empty(STEP_POOL_FRAMES, self.n_sensors, self.n_joints)
+            self._pool = BlockResult.empty(
+                STEP_POOL_FRAMES, self.n_sensors, self.n_joints, self.absent
+            )
             self._pool_records = tuple(self._pool)
             self._pool_rows = self._pool.frame_arrays()
             self._pool_used = 0
@@ -166,7 +184,7 @@ class KernelMethod:
         """Fuse the frames of ``block`` in order, advancing the state to its last frame; every
         intermediate of every frame, in arrays no other live object shares (`OUTPUTS`)."""
         block = checked_block(block, self.n_sensors, self.n_joints)
-        out = OUTPUTS.take(block.n_frames, self.n_sensors, self.n_joints)
+        out = OUTPUTS.take(block.n_frames, self.n_sensors, self.n_joints, self.absent)
         self._kernel(tuple(block), *self._fixed, tuple(out), 0)
         return out
 

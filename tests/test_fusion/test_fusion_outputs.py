@@ -1,7 +1,8 @@
 """`run_block`'s output arrays are reused (`fusion.runner.OutputPool`) only once nobody holds
 them: a kept result, a view of one or an Arrow array on its buffer stays as it was when
-returned, whatever is fused after; a dropped one's memory is written again; and a session cut
-into blocks fuses to the same numbers whether its results are kept or dropped as it goes."""
+returned, whatever is fused after; a dropped one's memory is written again; a session cut
+into blocks fuses to the same numbers whether its results are kept or dropped as it goes;
+and a raw baseline's results hold read-only constants where it computes nothing."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import pyarrow as pa
 import pytest
 from fusion_builders import RigScene
 
-from fusion import BlockResult, FrameBlock, FusionConfig, FusionStep, runner
+from fusion import BlockResult, FrameBlock, FusionConfig, FusionStep, make_method, runner
+from fusion.baselines import RAW_ABSENT, RAW_COMPUTED
 from fusion.runner import OutputPool
 
 
@@ -90,13 +92,36 @@ def test_results_are_the_same_kept_or_dropped() -> None:
 def test_the_pool_lets_the_oldest_go_past_its_size() -> None:
     pool = OutputPool(max_bytes=3 * block_bytes(40))
     held = [pool.take(40, 5, 15) for _ in range(5)]  # all in use: five fresh blocks
-    assert len({records[0].ctypes.data for records in held}) == 5
+    addresses = [out.d2.ctypes.data for out in held]
+    assert len(set(addresses)) == 5
     del held
-    again = [pool.take(40, 5, 15) for _ in range(3)]  # the three it still knows, reused
-    assert len(pool._held) == 3
-    assert {r[0].ctypes.data for r in again} == {r[0].ctypes.data for r in pool._held}
+    again = [pool.take(40, 5, 15) for _ in range(4)]
+    # the three it still knew are written again, the two oldest were let go: one is fresh
+    assert {out.d2.ctypes.data for out in again[:3]} == set(addresses[2:])
+    assert again[3].d2.ctypes.data not in addresses[2:]
     other = pool.take(40, 4, 15)  # another rig never gets these
-    assert other[2].shape == (40, 4, 15)
+    assert other.d2.shape == (40, 4, 15)
+
+
+def test_a_raw_baseline_holds_constants_where_it_computes_nothing() -> None:
+    """``average`` computes the times, the estimate and the fused measurement; every other
+    field is its absent value (NaN, 0, False) in a read-only array of no memory, in both
+    entry points, and writing into one raises instead of changing a shared value."""
+    blocks, scene = scene_blocks()
+    average = make_method("average", FusionConfig(), 5, 15, geometry=scene.geometry)
+    out = average.run_block(blocks[0])
+    frame = average.step(blocks[1].group(0))
+    for name, value in RAW_ABSENT.items():
+        for array in (getattr(out, name), getattr(frame, name)):
+            assert not array.flags.writeable and not any(array.strides), name
+            assert array.shape[-1] in (3, 5, 15), name
+            np.testing.assert_array_equal(array, np.full(array.shape, value), err_msg=name)
+    assert set(RAW_ABSENT) | set(RAW_COMPUTED) == set(BlockResult._fields)
+    for name in RAW_COMPUTED:
+        assert getattr(out, name).flags.writeable and getattr(out, name).strides[0], name
+    with pytest.raises(ValueError, match="read-only"):
+        out.d2[0, 0, 0] = 1.0
+    np.testing.assert_array_equal(out.fused_measurement, out.position)
 
 
 def block_bytes(n_frames: int) -> int:
