@@ -33,7 +33,7 @@ from kinlog.record.layout import (
     view_coordinates,
 )
 from kinlog.record.live import FLUSH_TIMEOUT_S, LiveOptions, serve_until_interrupted
-from kinlog.session.blocks import RowQueue, SessionBlock, ahead, finite_xyz
+from kinlog.session.blocks import RowQueue, SessionBlock, finite_xyz
 from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
 from kinlog.session.sync import SyncPlan
@@ -294,9 +294,9 @@ class Recorder:
 
     # -- streaming ----------------------------------------------------------------------
     def run(self) -> int:
-        """Fuse with every method, logging a chunk at a time; returns frames logged. The next
-        block is read and fused in a background thread (`ahead`) while this one is logged."""
-        blocks = ahead(self.session.run(self.options.methods, self.options.config, self.plan))
+        """Fuse with every method, logging a chunk at a time; returns frames logged (the next
+        block is fused in the background while this one is logged: `Session.run`)."""
+        blocks = self.session.run(self.options.methods, self.options.config, self.plan)
         logged = self._stream(blocks, self._logged, self._flush)
         self._log_mocap()
         return logged
@@ -353,7 +353,7 @@ class Recorder:
         def select(block: SessionBlock) -> dict[str, np.ndarray]:
             return self._observed(block) | {"estimate": block.arrays[method].position}
 
-        blocks = ahead(self.session.run(method, self.options.config, self.session.plan(body)))
+        blocks = self.session.run(method, self.options.config, self.session.plan(body))
         self._stream(blocks, select, lambda chunk: self._flush_body(body, chunk))
 
     def _flush_body(self, body: int, chunk: dict[str, np.ndarray]) -> int:

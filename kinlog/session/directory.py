@@ -60,7 +60,7 @@ from kinlog.session.association import (
     associate,
     torso_centres,
 )
-from kinlog.session.blocks import SessionBlock
+from kinlog.session.blocks import SessionBlock, ahead
 from kinlog.session.clock import OffsetEstimate, offset_candidates, speed_signal
 from kinlog.session.floor import Floor, estimate_floor
 from kinlog.session.manifest import (
@@ -558,7 +558,22 @@ class Session:
         method (``smoothed``) is handled here and nowhere else: it is run forward once over
         the whole session first, and its smoothed estimate replaces the forward one in every
         block it yields (its track costs O(frames x joints); every other method's memory is
-        one block)."""
+        one block).
+
+        The next block is gathered and fused in a background thread while the caller works
+        on this one (`ahead`: the kernels release the GIL), one block ahead at most; the
+        first block, and with it every start-up check and warning, is made in the caller's
+        thread, and an error in the background is raised at the block it stopped at."""
+        return ahead(self._run(methods, config, plan, chunk))
+
+    def _run(
+        self,
+        methods: Sequence[str] | Mapping[str, FusionConfig] | str,
+        config: FusionConfig | None,
+        plan: SyncPlan | None,
+        chunk: int,
+    ) -> Iterator[SessionBlock]:
+        """`run`'s blocks, made in the thread that asks for them."""
         configs = _method_configs(methods, config)
         plan = plan or self.plan()
         self.warn_if_not_ready()
