@@ -9,29 +9,12 @@ and file size. Baselines, run in the same child: fusing the same three methods w
 the grid alone (``Session.blocks`` and the mocap truth) plus sending the recording's own
 chunks to Rerun alone (``ratio_to_read_plus_send``, target 1.5x). Each leg runs ``--repeat``
 times in its child and its fastest run counts (a loaded machine slows some runs, never speeds
-one up); the peak memory is the record legs'. Targets: 10 minutes under 30 s and 1 GB, peak
+one up); the peak memory is the child's after the fusing and recording legs, before the
+reading and sending ones. Targets: 10 minutes under 30 s and 1 GB, peak
 memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed size per
 entity family (``sizes``), what each entity costs.
 
-Measured (2-core Intel Xeon, Python 3.11.7, load average about 3 from other jobs), back to
-back with the per-frame pipeline before (FrameGroup and StepResult per frame, issue #19),
-twice: 10 minutes recorded in 1.9-2.1 s (8,450-9,450 frames/s) against 4.9-5.6 s before;
-reading alone 0.41-0.43 s, sending alone 0.59 s, so 1.9-2.1x of the two (before: 4.9-5.5x
-of the same two). The last step (columns as Arrow arrays on the numpy values, per-sensor
-quantities copied sensor-major once per chunk, one sync plan, two columns gathered), back to
-back with the code before it, twice, load average about 2.3: 10 minutes 1.55-1.66 s ->
-1.48-1.53 s (11,790-12,190 frames/s), reading alone 0.28-0.29 -> 0.26 s, sending alone
-0.33-0.37 s, so 2.4-2.6x -> 2.5-2.6x of the two; 1 minute 0.25 -> 0.23 s. Target 1.5x not
-met: fusing alone (0.36 s with its reading) plus sending alone is already 1.2x, and
-building the Rerun columns of 64 entities a chunk (about 0.25 s, no single hot spot), the
-Rerun side of 1,170 send_columns calls, the mocap at its own rate and the setup add about
-0.8 s; making reading faster lowers both sides, so the ratio stays. Peak RSS (anonymous),
-this step: 1 minute 382-385 MB (224-227), 10 minutes 390-391 MB (233); earlier runs:
-1 minute 340 MB (183), 10 minutes 403 MB (244), 60 minutes 434 MB (262), +27 % (+43 %) at
-60 minutes; one probe (a single record) on the code before and now: 60 minutes 618 MB (324)
--> 426 MB (271), 1 minute 378 MB (219) -> 350 MB (193). What still grows is O(frames), not
-per block: the sync plan and the mocap index (about 28 MB at 60 minutes) and native memory
-of Rerun's writer; Python's own allocations stay flat from the first block to the last.
+The figures measured with it, and what they say, are in the README ("Benchmarks").
 
     python benchmarks/bench_record.py [--minutes 10] [--repeat 3] [--json]
 """

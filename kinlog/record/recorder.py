@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 import uuid
 import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -33,7 +33,7 @@ from kinlog.record.layout import (
     view_coordinates,
 )
 from kinlog.record.live import FLUSH_TIMEOUT_S, LiveOptions, serve_until_interrupted
-from kinlog.session.blocks import RowQueue, SessionBlock, ahead, finite_xyz
+from kinlog.session.blocks import RowQueue, SessionBlock, finite_xyz
 from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
 from kinlog.session.sync import SyncPlan
@@ -297,7 +297,7 @@ class Recorder:
         """Fuse with every method, logging a chunk at a time; returns frames logged (the next
         block is fused in the background while this one is logged: `Session.run`)."""
         blocks = self.session.run(self.options.methods, self.options.config, self.plan)
-        logged = self._stream(blocks, self._logged, self._flush, self._derived)
+        logged = self._stream(blocks, self._logged, self._flush)
         self._log_mocap()
         return logged
 
@@ -306,33 +306,17 @@ class Recorder:
         blocks: Iterable[SessionBlock],
         select: Callable[[SessionBlock], dict[str, np.ndarray]],
         flush: Callable[[dict[str, np.ndarray]], int],
-        derive: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
     ) -> int:
-        """Each block's ``select``ed arrays (its logged rows only) with what ``derive``
-        computes of them, regrouped into chunks of ``CHUNK_FRAMES`` rows, each handed to
-        ``flush``; returns the rows flushed. The selecting and deriving run in a background
-        thread of their own (`ahead`) while this one sends the chunk before to Rerun."""
+        """Each block's ``select``ed arrays (its logged rows only) regrouped into chunks of
+        ``CHUNK_FRAMES`` rows, each handed to ``flush``; returns the rows flushed."""
         queue, logged = RowQueue(), 0
-        for arrays in ahead(self._selected(blocks, select, derive)):
-            queue.put(arrays)
-            del arrays  # the queue holds what is logged, nothing more
+        for block in blocks:
+            rows = self._kept_rows(block)
+            queue.put({name: values[rows] for name, values in select(block).items()})
+            del block  # the fields not logged go now, not when the next block is fused
             while len(queue) >= CHUNK_FRAMES:
                 logged += flush(queue.take(CHUNK_FRAMES))
         return logged + flush(queue.take())
-
-    def _selected(
-        self,
-        blocks: Iterable[SessionBlock],
-        select: Callable[[SessionBlock], dict[str, np.ndarray]],
-        derive: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None,
-    ) -> Iterator[dict[str, np.ndarray]]:
-        """`_stream`'s arrays of each block: the logged rows of what ``select`` picks, and
-        what ``derive`` computes of those rows."""
-        for block in blocks:
-            rows = self._kept_rows(block)
-            arrays = {name: values[rows] for name, values in select(block).items()}
-            del block  # the fields not logged go now, not when the next block is fused
-            yield arrays | derive(arrays) if derive is not None else arrays
 
     def _kept_rows(self, block: SessionBlock) -> slice | np.ndarray:
         """The rows of ``block`` that are logged: every ``decimate``-th grid frame."""
@@ -359,60 +343,6 @@ class Recorder:
             arrays["tracking_state"] = block.observations.tracking_state
         arrays |= {f"{m}.position": block.arrays[m].position for m in self.options.methods}
         return arrays
-
-    def _derived(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """What `_flush` draws and plots that `_logged`'s ``arrays`` imply, frame by frame:
-        each observation's weight and the radius that shows it, which points are present,
-        (with diagnostics) the noise in cm and its caps, the discontinuous observations and
-        their shares, and (with mocap) the truth and every method's error against it."""
-        noise = np.asarray(arrays["primary.noise"], dtype=np.float64)  # (n, S, J)
-        weights = observation_weights(noise)
-        swapped = arrays["primary.swapped"].astype(bool)  # (n, S)
-        # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
-        by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
-        # the per-sensor arrays `_flush` sends sensor by sensor, copied sensor-major here
-        # (`sensor_rows`), in the thread that fuses, not in the one that sends
-        derived = {
-            "positions": sensor_rows(arrays["positions"]),
-            "radius": sensor_rows(style.weight_radius(by_point)),
-            "observed": sensor_rows(arrays["valid"] & finite_xyz(arrays["positions"])),
-            "weight": sensor_rows(weights, np.float64),
-        }
-        for method in self.options.methods:
-            derived[f"{method}.present"] = finite_xyz(arrays[f"{method}.position"])
-        if self.options.diagnostics:
-            sd_cm, capped = noise_sd_cm(noise)
-            vote = arrays["primary.vote"].astype(np.float64)
-            fast = arrays["primary.fast"].astype(bool)  # (n, J)
-            discontinuous = discontinuous_observations(vote, fast, noise)
-            seen = np.isfinite(noise).sum(axis=2)
-            with np.errstate(invalid="ignore", divide="ignore"):  # NaN: the sensor saw nothing
-                derived["capped_share"] = capped.sum(axis=2) / seen
-                derived["discontinuous_share"] = discontinuous.sum(axis=2) / seen
-            derived |= {
-                "noise_sd_cm": sensor_rows(sd_cm, np.float64),
-                "capped": capped,
-                "vote": sensor_rows(vote, np.float64),
-                "fast": fast,
-                "primary.d2": sensor_rows(arrays["primary.d2"], np.float64),
-                "theta_cm": sensor_rows(100 * arrays["primary.theta"], np.float64),
-                "tracking_state": sensor_rows(arrays["tracking_state"], np.float64),
-                "swapped": sensor_rows(swapped, np.float64),
-                "fused_noise_cm": 100 * np.sqrt(arrays["primary.fused_noise"]),
-                "innovation_cm": 100 * vector_norm(arrays["primary.innovation"]),
-            }
-        if self.truth is not None:
-            truth = self.truth(arrays["t_ns"])
-            derived |= {"truth": truth, "truth.present": finite_xyz(truth)}
-            evaluation = list(self.skeleton.evaluation)
-            for method in self.options.methods:
-                error_cm = 100 * vector_norm(arrays[f"{method}.position"] - truth)
-                with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    mean = np.nanmean(error_cm[:, evaluation], axis=1)
-                derived[f"error.{method}"] = error_cm
-                derived[f"error.{method}.mean"] = mean[:, None]
-        return derived
 
     def run_other_body(self, body: int) -> None:
         """Another person in the scene: the primary method's fused skeleton at
@@ -459,12 +389,18 @@ class Recorder:
             return 0
         frames, t_ns = chunk["frame"], chunk["t_ns"]
         index = self._indexes(frames, t_ns)
+        positions = chunk["positions"]  # (n, S, J, 3)
         primary = self.options.methods[0]
+        noise = np.asarray(chunk["primary.noise"], dtype=np.float64)  # (n, S, J)
+        weights = observation_weights(noise)
+        swapped = chunk["primary.swapped"].astype(bool)  # (n, S)
+        # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
+        by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
         # sensor-major copies, one per array for all sensors: a sensor's (n, J) slice of
         # an (n, S, J) array is strided, and each send would copy it again
-        radii = sensor_major(chunk["radius"])
-        by_sensor = sensor_major(chunk["positions"])
-        observed = sensor_major(chunk["observed"])
+        radii = sensor_major(style.weight_radius(by_point))
+        by_sensor = sensor_major(positions)
+        observed = sensor_major(chunk["valid"]) & finite_xyz(by_sensor)
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
                 f"world/{sensor}/skeleton",
@@ -483,13 +419,13 @@ class Recorder:
                 path,
                 index,
                 estimate,
-                chunk[f"{method}.present"],
+                finite_xyz(estimate),
                 100 if method == primary else 101,
             )
         if self.options.diagnostics:
-            self._send_diagnostics(frames, t_ns, index, chunk)
+            self._send_diagnostics(frames, t_ns, index, chunk, noise, weights)
         if self.truth is not None:
-            self._send_errors(index, chunk)
+            self._send_errors(index, t_ns, chunk)
         return len(frames)
 
     def _send_skeleton(
@@ -510,18 +446,23 @@ class Recorder:
         t_ns: np.ndarray,
         index: list[rr.TimeColumn],
         chunk: dict[str, np.ndarray],
+        noise: np.ndarray,
+        weights: np.ndarray,
     ) -> None:
-        capped = chunk["capped"]
+        sd_cm, capped = noise_sd_cm(noise)
+        vote = chunk["primary.vote"].astype(np.float64)
+        fast = chunk["primary.fast"].astype(bool)  # (n, J)
+        discontinuous = discontinuous_observations(vote, fast, noise)
         per_sensor = {  # each (S, n, J) float64, one transposing copy (and cast) per array
-            "weight": chunk["weight"],
-            "noise": chunk["noise_sd_cm"],
+            "weight": weights,
+            "noise": sd_cm,
             "d2": chunk["primary.d2"],
-            "vote": chunk["vote"],
-            "theta": chunk["theta_cm"],
+            "vote": vote,
+            "theta": 100 * chunk["primary.theta"],
             "tracking_state": chunk["tracking_state"],
         }
         by_sensor = {q: sensor_major(values, np.float64) for q, values in per_sensor.items()}
-        swapped = sensor_major(chunk["swapped"], np.float64)  # (S, n)
+        swapped = sensor_major(chunk["primary.swapped"], np.float64)  # (S, n)
         for s, sensor in enumerate(self.sensors):
             for quantity, values in by_sensor.items():
                 self._scalars(f"fusion/{quantity}/{sensor}", index, values[s])
@@ -532,12 +473,16 @@ class Recorder:
                 self._scalars(
                     f"fusion/capped/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
                 )
-        for flag in ("capped", "discontinuous"):
-            self._scalars(f"fusion/{flag}_share", index, chunk[f"{flag}_share"])
+        seen = np.isfinite(noise)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
+                share = mask.sum(axis=2) / seen.sum(axis=2)  # NaN: the sensor saw nothing
+                self._scalars(f"fusion/{flag}_share", index, share)
+        fused_noise = chunk["primary.fused_noise"].astype(np.float64)
         per_joint = {
-            "fast": chunk["fast"],
-            "fused_noise": chunk["fused_noise_cm"],
-            "innovation": chunk["innovation_cm"],
+            "fast": fast,
+            "fused_noise": 100 * np.sqrt(fused_noise),
+            "innovation": 100 * vector_norm(chunk["primary.innovation"]),
         }
         for quantity, values in per_joint.items():
             self._scalars(f"fusion/{quantity}", index, values)
@@ -545,12 +490,22 @@ class Recorder:
         for quantity in ("weight", "noise", "d2", "vote"):
             self._scalars(f"{focus}/{quantity}", index, per_sensor[quantity][:, :, self.focus])
 
-    def _send_errors(self, index: list[rr.TimeColumn], chunk: dict[str, np.ndarray]) -> None:
-        truth, present = chunk["truth"], chunk["truth.present"]
+    def _send_errors(
+        self, index: list[rr.TimeColumn], t_ns: np.ndarray, chunk: dict[str, np.ndarray]
+    ) -> None:
+        assert self.truth is not None
+        truth = self.truth(t_ns)
+        present = finite_xyz(truth)
         self._send_skeleton("world/truth/skeleton", index, truth, present, 199)
+        evaluation = list(self.skeleton.evaluation)
         for method in self.options.methods:
-            self._scalars(f"error/{method}/joints", index, chunk[f"error.{method}"])
-            self._scalars(f"error/{method}/mean", index, chunk[f"error.{method}.mean"])
+            estimate = chunk[f"{method}.position"]
+            error_cm = 100 * vector_norm(estimate - truth)
+            with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(error_cm[:, evaluation], axis=1)
+            self._scalars(f"error/{method}/joints", index, error_cm)
+            self._scalars(f"error/{method}/mean", index, mean[:, None])
 
     def _log_mocap(self) -> None:
         """Each mocap source at its own rate, on ``time`` only, in the global frame (the
@@ -606,16 +561,8 @@ def mirror_permutation(skeleton: SkeletonModel) -> np.ndarray:
 
 def sensor_major(values: np.ndarray, dtype: type | None = None) -> np.ndarray:
     """(S, n, ...) contiguous copy of an (n, S, ...) array (cast to ``dtype`` when given, in
-    the same pass): every sensor's slice is then contiguous, so sending it copies nothing.
-    No copy when ``values`` is already such a copy seen row-major (`sensor_rows`)."""
+    the same pass): every sensor's slice is then contiguous, so sending it copies nothing."""
     return np.ascontiguousarray(np.swapaxes(values, 0, 1), dtype=dtype)
-
-
-def sensor_rows(values: np.ndarray, dtype: type | None = None) -> np.ndarray:
-    """``values`` (n, S, ...) as a row-major view of its `sensor_major` copy: the same values
-    and shape, so it queues and slices by row like any block array, while `sensor_major`
-    of it (or of its rows, when they are all of them) is that copy, made already."""
-    return np.swapaxes(sensor_major(values, dtype), 0, 1)
 
 
 def vector_norm(vectors: np.ndarray) -> np.ndarray:
