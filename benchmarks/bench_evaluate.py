@@ -17,16 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-SIMULATE = """
-from kinlog.simulate.motion import builtin_motion
-from kinlog.simulate.writer import simulate_session
-simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
-"""
+from bench_record import SIMULATE, child  # the same simulated session, the same child runner
 
 MEASURE = """
 import json, time
@@ -58,11 +52,6 @@ directory.ahead = ahead
 print(json.dumps({{"frames": plan.grid.frames, "evaluate_s": evaluate_s, "fuse_only_s": fuse_s,
                   "sequential_s": sequential_s}}))
 """
-
-
-def child(code: str) -> str:
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
 
 
 def main() -> None:
