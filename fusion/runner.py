@@ -110,9 +110,9 @@ class OutputPool:
 
 
 OUTPUTS = OutputPool(max_bytes=64 * 2**20)
-"""The process's `OutputPool`: room for seven blocks of 1024 frames of 5 sensors and 25
-joints: the three methods of a recording, for the block being logged and the one fused
-ahead of it."""
+"""The process's `OutputPool`: room for seven of ``default``'s output blocks of 1024 frames, 5
+sensors and 25 joints (9 MB each; a raw baseline's take an eighth of that): a recording's
+methods for the block being logged and the one fused ahead of it, with room to spare."""
 
 
 class KernelMethod:
