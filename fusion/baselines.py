@@ -1,6 +1,7 @@
 """The baselines of docs/method.md with the fusion step's interface (``step`` and
 ``run_block``, same constructor shape), each a kernel of `fusion.kernel`. Their results carry
-NaN for the intermediates they do not compute (no vote: 0; not fast, not swapped: False)."""
+NaN for the intermediates they do not compute (no vote: 0; not fast, not swapped: False), as
+read-only constants (`RAW_ABSENT`, `CENTRE_KF_ABSENT`, `GATED_ABSENT`)."""
 
 from __future__ import annotations
 
@@ -20,23 +21,37 @@ _CENTRE, _AVERAGE, _CONFIDENCE = 0, 1, 2
 """``raw_weighting`` of `fusion.kernel.raw_block`: which raw combination."""
 
 
-RAW_COMPUTED = ("t_ns", "dt_s", "position", "fused_measurement")
-"""The result fields a raw baseline computes (`fusion.kernel.raw_block`)."""
-
-
 def _absent_value(array: np.ndarray) -> object:
     """What a field holds where nothing computes it: NaN, 0 (votes) or False (flags)."""
     kind = array.dtype.kind
     return math.nan if kind == "f" else False if kind == "b" else 0
 
 
-RAW_ABSENT = MappingProxyType({
-    name: _absent_value(array)
-    for name, array in BlockResult.empty(0, 1, 1)._asdict().items()
-    if name not in RAW_COMPUTED
-})  # fmt: skip
-"""Every other field, with its value: a raw baseline's results hold read-only constants there
-(`BlockResult.empty`), which cost a recording's blocks no memory and the kernel no time."""
+_FIELDS = BlockResult.empty(0, 1, 1)._asdict()
+
+
+def _absent(names: tuple[str, ...]) -> MappingProxyType[str, object]:
+    """The fields ``names`` with their `_absent_value`: what a baseline's results hold as
+    read-only constants (`BlockResult.empty`), which cost a recording's blocks no memory and
+    the kernel no time."""
+    return MappingProxyType({name: _absent_value(_FIELDS[name]) for name in names})
+
+
+SCORES = ("likelihood", "likelihood_noise", "theta", "vote", "swapped", "mirror_recovered",
+          "fast", "recovered", "bone_length")  # fmt: skip
+"""The proposed method's scores and rules that no baseline computes."""
+
+RAW_COMPUTED = ("t_ns", "dt_s", "position", "fused_measurement")
+"""The result fields a raw baseline computes (`fusion.kernel.raw_block`)."""
+
+RAW_ABSENT = _absent(tuple(name for name in _FIELDS if name not in RAW_COMPUTED))
+"""A raw baseline's every other field."""
+
+CENTRE_KF_ABSENT = _absent(("d2", *SCORES))
+"""What ``centre_kf`` does not compute (`fusion.kernel.centre_kf_block`)."""
+
+GATED_ABSENT = _absent(SCORES)
+"""What ``gated`` does not compute: it reports d2 (`fusion.kernel.gated_block`)."""
 
 
 def _checked_reference(reference: int, n_sensors: int) -> int:
@@ -94,7 +109,9 @@ class CentreKF(KernelMethod):
         self.reference = _checked_reference(reference, n_sensors)
         params = kernel_params(config, reference=reference)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, "run_centre_kf", params, rig)
+        super().__init__(
+            config, n_sensors, n_joints, "run_centre_kf", params, rig, CENTRE_KF_ABSENT
+        )
 
 
 class Gated(KernelMethod):
@@ -121,4 +138,4 @@ class Gated(KernelMethod):
         )
         params = kernel_params(own_q, gate=self.gate)
         rig = Rig.of(None, n_sensors, n_joints)
-        super().__init__(config, n_sensors, n_joints, "run_gated", params, rig)
+        super().__init__(config, n_sensors, n_joints, "run_gated", params, rig, GATED_ABSENT)

@@ -14,7 +14,8 @@ would assume no NaN or infinity (``nnan``, ``ninf``, numba's ``fastmath=True``) 
 NaN marks every missing value here, and ``math.isfinite`` tests must keep working.
 
 Threads. The block kernels and the smoother (``@njit(..., nogil=True)``) release the GIL while
-they run: the recorder fuses the next block in a background thread while it logs this one.
+they run: `Session.run` fuses the next block in a background thread while its caller works
+on this one.
 
 Conventions. Nopython mode throughout (no object mode), in fixed types: float64 coordinates,
 int64 times in ns, uint8 tracking states, bool masks. The inputs come in a
@@ -967,26 +968,6 @@ def correct(
 # Baselines (docs/method.md "Baselines").
 
 
-@equation
-def no_scores(out: BlockResult, o: int, with_d2: bool) -> None:
-    """The intermediates a baseline does not compute: NaN scores (and d2 unless ``with_d2``),
-    no votes, not fast, not swapped."""
-    n_sensors, n_joints = out.vote.shape[1], out.vote.shape[2]
-    for s in range(n_sensors):
-        out.swapped[o, s] = False
-        for j in range(n_joints):
-            if not with_d2:
-                out.d2[o, s, j] = NAN
-            out.likelihood[o, s, j] = out.likelihood_noise[o, s, j] = NAN
-            out.theta[o, s, j] = out.noise[o, s, j] = NAN
-            out.vote[o, s, j] = 0
-    for j in range(n_joints):
-        out.mirror_recovered[o, j] = False
-        out.fast[o, j] = False
-        out.recovered[o, j] = out.predicted[o, j] = False
-        out.process_noise[o, j] = out.bone_length[o, j] = NAN
-
-
 @njit(cache=True, fastmath=FAST_MATH, nogil=True)
 def raw_block(
     frames: FrameBlock,
@@ -1041,8 +1022,10 @@ def centre_kf_block(
     first: int,
 ) -> None:
     """``centre_kf``: the reference sensor alone through the fusion step's Kalman filter, with
-    the fixed noise r0 for every observation (no likelihood, no votes, no inferred gain)."""
-    n_joints = frames.valid.shape[2]
+    the fixed noise r0 for every observation (no likelihood, no votes, no inferred gain). The
+    scores it does not compute are read-only constants of ``out``
+    (`fusion.baselines.CENTRE_KF_ABSENT`)."""
+    n_sensors, n_joints = frames.valid.shape[1], frames.valid.shape[2]
     ref = cfg.reference
     weighted_sum = np.zeros(3)
     for k in range(frames.t_ns.shape[0]):
@@ -1050,8 +1033,9 @@ def centre_kf_block(
         t_ns = frames.t_ns[k]
         dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
         out.t_ns[o], out.dt_s[o] = t_ns, dt
-        no_scores(out, o, False)
         for j in range(n_joints):
+            for s in range(n_sensors):
+                out.noise[o, s, j] = NAN  # the reference's is set below
             predict(state, j, dt, cfg)
             fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)
             seen = is_observation(frames, k, ref, j)
@@ -1091,7 +1075,6 @@ def gated_block(
         t_ns = frames.t_ns[k]
         dt = measured_dt(state.clock, t_ns, cfg.nominal_dt_s)
         out.t_ns[o], out.dt_s[o] = t_ns, dt
-        no_scores(out, o, True)
         for j in range(n_joints):
             predict(state, j, dt, cfg)
             fresh = is_fresh(state.last_seen_ns[j], t_ns, cfg.reinit_after_ns)

@@ -2,9 +2,11 @@
 them: a kept result, a view of one or an Arrow array on its buffer stays as it was when
 returned, whatever is fused after; a dropped one's memory is written again; a session cut
 into blocks fuses to the same numbers whether its results are kept or dropped as it goes;
-and a raw baseline's results hold read-only constants where it computes nothing."""
+and a baseline's results hold read-only constants where it computes nothing."""
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 import pyarrow as pa
@@ -12,7 +14,7 @@ import pytest
 from fusion_builders import RigScene
 
 from fusion import BlockResult, FrameBlock, FusionConfig, FusionStep, make_method, runner
-from fusion.baselines import RAW_ABSENT, RAW_COMPUTED
+from fusion.baselines import CENTRE_KF_ABSENT, GATED_ABSENT, RAW_ABSENT, RAW_COMPUTED
 from fusion.runner import OutputPool
 
 
@@ -103,25 +105,33 @@ def test_the_pool_lets_the_oldest_go_past_its_size() -> None:
     assert other.d2.shape == (40, 4, 15)
 
 
-def test_a_raw_baseline_holds_constants_where_it_computes_nothing() -> None:
-    """``average`` computes the times, the estimate and the fused measurement; every other
-    field is its absent value (NaN, 0, False) in a read-only array of no memory, in both
-    entry points, and writing into one raises instead of changing a shared value."""
+@pytest.mark.parametrize(
+    ("name", "absent"),
+    [("average", RAW_ABSENT), ("centre_kf", CENTRE_KF_ABSENT), ("gated", GATED_ABSENT)],
+)
+def test_a_baseline_holds_constants_where_it_computes_nothing(
+    name: str, absent: Mapping[str, object]
+) -> None:
+    """Every field a baseline does not compute is its absent value (NaN, 0, False) in a
+    read-only array of no memory, in both entry points, and writing into one raises instead
+    of changing a shared value; every other field is an array of its own."""
     blocks, scene = scene_blocks()
-    average = make_method("average", FusionConfig(), 5, 15, geometry=scene.geometry)
-    out = average.run_block(blocks[0])
-    frame = average.step(blocks[1].group(0))
-    for name, value in RAW_ABSENT.items():
-        for array in (getattr(out, name), getattr(frame, name)):
-            assert not array.flags.writeable and not any(array.strides), name
-            assert array.shape[-1] in (3, 5, 15), name
-            np.testing.assert_array_equal(array, np.full(array.shape, value), err_msg=name)
-    assert set(RAW_ABSENT) | set(RAW_COMPUTED) == set(BlockResult._fields)
-    for name in RAW_COMPUTED:
-        assert getattr(out, name).flags.writeable and getattr(out, name).strides[0], name
+    method = make_method(name, FusionConfig(), 5, 15, geometry=scene.geometry)
+    out = method.run_block(blocks[0])
+    frame = method.step(blocks[1].group(0))
+    for field, value in absent.items():
+        for array in (getattr(out, field), getattr(frame, field)):
+            assert not array.flags.writeable and not any(array.strides), field
+            np.testing.assert_array_equal(array, np.full(array.shape, value), err_msg=field)
+    for field in set(BlockResult._fields) - set(absent):
+        array = getattr(out, field)
+        assert array.flags.writeable and array.strides[0], field
+    first = next(iter(absent))
     with pytest.raises(ValueError, match="read-only"):
-        out.d2[0, 0, 0] = 1.0
-    np.testing.assert_array_equal(out.fused_measurement, out.position)
+        getattr(out, first)[0] = 1
+    if name == "average":
+        assert set(RAW_ABSENT) | set(RAW_COMPUTED) == set(BlockResult._fields)
+        np.testing.assert_array_equal(out.fused_measurement, out.position)
 
 
 def block_bytes(n_frames: int) -> int:
