@@ -36,6 +36,7 @@ from kinlog.record.live import FLUSH_TIMEOUT_S, LiveOptions, serve_until_interru
 from kinlog.session.blocks import RowQueue, SessionBlock, finite_xyz
 from kinlog.session.directory import Session
 from kinlog.session.manifest import SourceSpec
+from kinlog.session.placing import place
 from kinlog.session.sync import SyncPlan
 
 # Frames per send_columns chunk: ~34 s of capture, a session block (`Session.run` yields 1024
@@ -511,13 +512,16 @@ class Recorder:
         """Each mocap source at its own rate, on ``time`` only, in the global frame (the
         truth on the grid, on both timelines, is ``world/truth/skeleton``)."""
         for m, spec in enumerate(self.session.manifest.mocap):
-            _, table = self.session.source(spec.name)
-            rot, shift = spec.to_global[:3, :3], spec.to_global[:3, 3]
+            meta, table = self.session.source(spec.name)
+            joints = np.arange(meta.skeleton.n_joints)
             for start in range(0, table.num_rows, MOCAP_CHUNK_ROWS):
                 rows = table.slice(start, MOCAP_CHUNK_ROWS)
                 t_ns = rows.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
-                points = positions_array(rows).astype(np.float64) @ rot.T + shift
-                present = (tracking_array(rows) > 0) & finite_xyz(points)
+                points = np.empty((rows.num_rows, len(joints), 3))
+                tracking = np.empty(points.shape[:2], dtype=np.uint8)
+                place(positions_array(rows), tracking_array(rows), joints,
+                      np.arange(rows.num_rows), spec.to_global, points, tracking)  # fmt: skip
+                present = (tracking > 0) & finite_xyz(points)
                 self._send_skeleton(
                     "world/mocap/skeleton", self._indexes(None, t_ns), points, present, 200 + m
                 )

@@ -70,6 +70,7 @@ from kinlog.session.manifest import (
     load_manifest,
     rigid_transform,
 )
+from kinlog.session.placing import place
 from kinlog.session.sync import (
     MAX_GAP_S,
     SourceFrames,
@@ -116,21 +117,37 @@ class SensorView:
     table: pa.Table
     joints: np.ndarray  # (J_fused,) source joint index feeding each fused joint
 
-    def gather(self, rows: np.ndarray, local: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def gather(
+        self,
+        rows: np.ndarray,
+        local: bool = False,
+        positions: np.ndarray | None = None,
+        tracking: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, J, 3) float64 in the global frame (``local``: the sensor's own) and
-        tracking (n, J) of ``rows`` (-1 entries are returned as NaN / not tracked)."""
-        present = rows >= 0
+        tracking (n, J) uint8 of ``rows`` (-1 entries are returned as NaN / not tracked),
+        written into ``positions`` and ``tracking`` when given (a sensor's slice of a block:
+        no copy into it afterwards), else into fresh arrays.
+
+        One take of the two columns used (a take of every column copied the timestamps,
+        frame numbers and body ids of each row too), then one compiled pass that picks,
+        widens, moves and places each row (`kinlog.session.placing`)."""
+        rows = np.asarray(rows)
         n, n_joints = len(rows), len(self.joints)
-        positions = np.full((n, n_joints, 3), np.nan)
-        tracking = np.zeros((n, n_joints), dtype=np.uint8)
-        if present.any():
-            # only the two columns used: a take of every column copied the timestamps, frame
-            # numbers and body ids of each row too
-            taken = take_rows(self.table.select(GATHERED), rows[present])
-            points = positions_array(taken)[:, self.joints].astype(np.float64)
+        if positions is None:
+            positions = np.empty((n, n_joints, 3))
+        if tracking is None:
+            tracking = np.empty((n, n_joints), dtype=np.uint8)
+        present = rows >= 0
+        where = np.flatnonzero(present)
+        if len(where) < n:
+            positions[~present] = np.nan
+            tracking[~present] = 0
+        if len(where):
+            taken = take_rows(self.table.select(GATHERED), rows[where])
             transform = np.eye(4) if local else self.spec.to_global
-            positions[present] = points @ transform[:3, :3].T + transform[:3, 3]
-            tracking[present] = tracking_array(taken)[:, self.joints]
+            place(positions_array(taken), tracking_array(taken), self.joints, where, transform,
+                  positions, tracking)  # fmt: skip
         return positions, tracking
 
 
@@ -489,9 +506,11 @@ class Session:
         end = plan.grid.frames if stop_at is None else min(stop_at, plan.grid.frames)
         for start in range(first, end, chunk):
             stop = min(start + chunk, end)
-            gathered = [v.gather(plan.rows[s, start:stop]) for s, v in enumerate(sensors)]
-            positions = np.stack([g[0] for g in gathered], axis=1)  # (n, S, J, 3)
-            tracking = np.stack([g[1] for g in gathered], axis=1)
+            positions = np.empty((stop - start, len(sensors), self.skeleton.n_joints, 3))
+            tracking = np.empty(positions.shape[:3], dtype=np.uint8)
+            for s, view in enumerate(sensors):  # straight into the sensor's slice
+                view.gather(plan.rows[s, start:stop], positions=positions[:, s],
+                            tracking=tracking[:, s])  # fmt: skip
             valid = ((plan.rows[:, start:stop] >= 0) & usable[:, None]).T[:, :, None] & (
                 tracking > 0
             )
