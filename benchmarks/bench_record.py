@@ -10,9 +10,10 @@ the grid alone (``Session.blocks`` and the mocap truth) plus sending the recordi
 chunks to Rerun alone (``ratio_to_read_plus_send``, target 1.5x). Each leg runs ``--repeat``
 times in its child and its fastest run counts (a loaded machine slows some runs, never speeds
 one up); the peak memory is the child's after the fusing and recording legs, before the
-reading and sending ones. Targets: 10 minutes under 30 s and 1 GB, peak
-memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed size per
-entity family (``sizes``), what each entity costs.
+reading and sending ones. Each record writes to a path with no file at it (the last run's
+is removed first, untimed), as the send leg writes to a new file. Targets: 10 minutes under
+30 s and 1 GB, peak memory within 25 % of the 1-minute one. ``--json`` also gives the
+uncompressed size per entity family (``sizes``), what each entity costs.
 
 The figures measured with it, and what they say, are in the README ("Benchmarks").
 
@@ -36,7 +37,7 @@ simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
 """
 
 RECORD = """
-import json, threading, time
+import json, os, threading, time
 def status(key):
     return int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1])
 anon = [0]
@@ -49,9 +50,10 @@ from kinlog.evaluate.truth import mocap_truth
 from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
-def best(leg):  # each leg {repeat} times in this child, its fastest run (a loaded machine
-    times = []  # slows some runs, never speeds one up)
+def best(leg, before=lambda: None):  # each leg {repeat} times in this child, its fastest
+    times = []  # run (a loaded machine slows some runs, never speeds one up)
     for _ in range({repeat}):
+        before()  # untimed
         start = time.perf_counter()
         result = leg()
         times.append(time.perf_counter() - start)
@@ -65,7 +67,9 @@ def record():
     return record_session(session, {rrd!r}, RecordOptions(methods=methods),
                           truth=mocap_truth(session))
 fuse_s, _ = best(fuse_only)
-record_s, summary = best(record)
+# each record starts with no file at its output, as the send leg starts with a new one:
+# replacing the last run's recording made the file system free 190 MB (0.05-0.3 s here)
+record_s, summary = best(record, before=lambda: os.path.exists({rrd!r}) and os.remove({rrd!r}))
 peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
 # the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
 # the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
