@@ -90,6 +90,8 @@ class MocapTruth:
         both = self._joints(rows)  # the bracketing samples below and above, in one take
         lo, hi = both[:n], both[n:]
         truth = blend(b.weight, lo, hi, finite_xyz(lo), finite_xyz(hi))
+        if (self.transform == np.eye(4)).all():  # no alignment: the product would be a copy
+            return truth
         return truth @ self.transform[:3, :3].T + self.transform[:3, 3]
 
     def _joints(self, rows: np.ndarray) -> np.ndarray:

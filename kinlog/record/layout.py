@@ -107,18 +107,19 @@ def send_skeleton(
     # index from a contiguous (n * J, 3): a boolean mask over a strided (n, J, 3) is ten
     # times slower (the recorder sends a few hundred of these)
     flat = np.flatnonzero(present)
-    n_joints = present.shape[1]
+    n_rows, n_joints = present.shape
     # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
     # point can be dropped (partition(lengths) silently drops those beyond a short sum)
-    offsets = np.zeros(len(present) + 1, dtype=np.int32)
+    offsets = np.zeros(n_rows + 1, dtype=np.int32)
     np.cumsum(np.count_nonzero(present, axis=1), out=offsets[1:])
     taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0).astype(np.float32)
     positions = pa.FixedSizeListArray.from_arrays(
         pa.array(taken.reshape(-1), type=pa.float32()), type=_POSITION3D
     )
+    keypoint_ids = joint_ids(n_joints, n_rows).take(flat)  # flat % n_joints, 8x faster
     columns = [
         arrow_column(_POINTS.descriptor_positions(), positions, offsets),
-        arrow_column(_POINTS.descriptor_keypoint_ids(), _values(flat % n_joints, _U16), offsets),
+        arrow_column(_POINTS.descriptor_keypoint_ids(), pa.array(keypoint_ids, _U16), offsets),
         arrow_column(
             _POINTS.descriptor_class_ids(),
             pa.array(np.full(len(flat), class_id, dtype=np.uint16), type=_U16),
@@ -129,6 +130,22 @@ def send_skeleton(
         sizes = np.ascontiguousarray(radii).reshape(-1).take(flat)
         columns.append(arrow_column(_POINTS.descriptor_radii(), _values(sizes, _F32), offsets))
     rec.send_columns(path, indexes=indexes, columns=columns)
+
+
+_JOINT_IDS: dict[int, np.ndarray] = {}
+
+
+def joint_ids(n_joints: int, n_rows: int) -> np.ndarray:
+    """(n_rows * n_joints,) uint16 ``0, 1, ..., n_joints - 1`` repeated: the joint of each flat
+    index of an (n_rows, n_joints) array, kept per skeleton size (read-only) and grown as
+    needed; a take from it is what ``flat % n_joints`` gives, without the integer division
+    (which cost more than the rest of a skeleton's columns)."""
+    ids = _JOINT_IDS.get(n_joints)
+    if ids is None or len(ids) < n_rows * n_joints:
+        ids = np.tile(np.arange(n_joints, dtype=np.uint16), max(n_rows, 1024))
+        ids.flags.writeable = False
+        _JOINT_IDS[n_joints] = ids
+    return ids[: n_rows * n_joints]
 
 
 def scalar_columns(values: np.ndarray) -> list[rr.ComponentColumn]:
