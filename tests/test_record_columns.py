@@ -12,7 +12,7 @@ import pytest
 import rerun as rr
 
 from kinlog.record.layout import scalar_columns, send_skeleton, time_indexes
-from kinlog.record.recorder import sensor_major, vector_norm
+from kinlog.record.recorder import vector_norm
 
 
 class Captured:
@@ -105,13 +105,3 @@ def test_vector_norm_is_numpy_norm_bit_for_bit() -> None:
         ours, theirs = vector_norm(v), np.linalg.norm(v, axis=-1)
         assert ours.dtype == theirs.dtype
         assert np.array_equal(ours.view(np.uint8), theirs.view(np.uint8))  # same bits, NaN too
-
-
-def test_sensor_major_is_each_sensor_slice_contiguous() -> None:
-    values = np.arange(2 * 3 * 4, dtype=np.int8).reshape(2, 3, 4)  # (n, S, J)
-    major = sensor_major(values, np.float64)
-    assert major.shape == (3, 2, 4) and major.dtype == np.float64
-    assert major.flags.c_contiguous
-    for s in range(3):
-        assert np.array_equal(major[s], values[:, s].astype(np.float64))
-    assert sensor_major(values).dtype == np.int8

@@ -69,12 +69,6 @@ def method_color(index: int) -> RGB:
     return METHOD_COLORS[index % len(METHOD_COLORS)]
 
 
-def weight_radius(weight: np.ndarray) -> np.ndarray:
-    """Point radius (m) showing an observation's weight in its fused joint (NaN: minimum)."""
-    share = np.nan_to_num(np.clip(weight, 0.0, 1.0), nan=0.0)
-    return (SENSOR_RADIUS_MIN + (SENSOR_RADIUS_FULL - SENSOR_RADIUS_MIN) * share).astype(np.float32)
-
-
 @dataclass(frozen=True)
 class Scene:
     """What the blueprint needs to know about a recording."""

@@ -24,6 +24,7 @@ from fusion import FusionConfig
 from kinlog.errors import KinlogError
 from kinlog.record import blueprint as style
 from kinlog.record.blueprint import Scene, blueprint
+from kinlog.record.derive import QUANTITIES, Derived, Diagnostics, derive
 from kinlog.record.layout import (
     hide_labels,
     scalar_columns,
@@ -57,7 +58,7 @@ DIAGNOSTIC_FIELDS = ("vote", "fast", "d2", "theta", "fused_noise", "innovation")
 """The primary method's further result fields the diagnostics log."""
 
 
-PER_SENSOR = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
+PER_SENSOR = QUANTITIES  # weight, noise, d2, vote, theta, tracking_state
 """Per-sensor quantities, one entity per quantity and sensor with a series per joint.
 ``likelihood`` (exp(-d2/2)) and ``likelihood_noise`` (r0 / max(likelihood, l_min)) follow
 from d2 and are no longer logged (the Parquet diagnostics keep them)."""
@@ -390,26 +391,25 @@ class Recorder:
             return 0
         frames, t_ns = chunk["frame"], chunk["t_ns"]
         index = self._indexes(frames, t_ns)
-        positions = chunk["positions"]  # (n, S, J, 3)
         primary = self.options.methods[0]
-        noise = np.asarray(chunk["primary.noise"], dtype=np.float64)  # (n, S, J)
-        weights = observation_weights(noise)
-        swapped = chunk["primary.swapped"].astype(bool)  # (n, S)
-        # a swapped sensor's point j was fused into joint mirror[j]: size it by that weight
-        by_point = np.where(swapped[:, :, None], weights[:, :, self.mirror], weights)
-        # sensor-major copies, one per array for all sensors: a sensor's (n, J) slice of
-        # an (n, S, J) array is strided, and each send would copy it again
-        radii = sensor_major(style.weight_radius(by_point))
-        by_sensor = sensor_major(positions)
-        observed = sensor_major(chunk["valid"]) & finite_xyz(by_sensor)
+        diagnostics = (
+            Diagnostics(chunk["tracking_state"], chunk["primary.vote"], chunk["primary.fast"],
+                        chunk["primary.d2"], chunk["primary.theta"])
+            if self.options.diagnostics else None
+        )  # fmt: skip
+        # every sensor's points, trust and diagnostics sensor-major (a sensor's (n, J) slice
+        # of an (n, S, J) array is strided, and each send would copy it again), one pass
+        derived = derive(chunk["positions"], chunk["valid"], chunk["primary.noise"],
+                         chunk["primary.swapped"], self.mirror, NOISE_SD_CAP_CM,
+                         diagnostics)  # fmt: skip
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
                 f"world/{sensor}/skeleton",
                 index,
-                by_sensor[s],
-                observed[s],
+                derived.positions[s],
+                derived.observed[s],
                 s + 1,
-                radii[s],
+                derived.radii[s],
             )
         for method in self.options.methods:
             estimate = chunk[f"{method}.position"]
@@ -424,7 +424,7 @@ class Recorder:
                 100 if method == primary else 101,
             )
         if self.options.diagnostics:
-            self._send_diagnostics(frames, t_ns, index, chunk, noise, weights)
+            self._send_diagnostics(frames, t_ns, index, chunk, derived)
         if self.truth is not None:
             self._send_errors(index, t_ns, chunk)
         return len(frames)
@@ -447,49 +447,33 @@ class Recorder:
         t_ns: np.ndarray,
         index: list[rr.TimeColumn],
         chunk: dict[str, np.ndarray],
-        noise: np.ndarray,
-        weights: np.ndarray,
+        derived: Derived,
     ) -> None:
-        sd_cm, capped = noise_sd_cm(noise)
-        vote = chunk["primary.vote"].astype(np.float64)
-        fast = chunk["primary.fast"].astype(bool)  # (n, J)
-        discontinuous = discontinuous_observations(vote, fast, noise)
-        per_sensor = {  # each (S, n, J) float64, one transposing copy (and cast) per array
-            "weight": weights,
-            "noise": sd_cm,
-            "d2": chunk["primary.d2"],
-            "vote": vote,
-            "theta": 100 * chunk["primary.theta"],
-            "tracking_state": chunk["tracking_state"],
-        }
-        by_sensor = {q: sensor_major(values, np.float64) for q, values in per_sensor.items()}
-        swapped = sensor_major(chunk["primary.swapped"], np.float64)  # (S, n)
+        by_sensor = dict(zip(PER_SENSOR, derived.quantities, strict=True))  # each (S, n, J)
         for s, sensor in enumerate(self.sensors):
-            for quantity, values in by_sensor.items():
-                self._scalars(f"fusion/{quantity}/{sensor}", index, values[s])
-            self._scalars(f"fusion/swapped/{sensor}", index, swapped[s][:, None])
-            rows = np.flatnonzero(capped[:, s].any(axis=1))  # only frames with a flag
+            for quantity in PER_SENSOR:
+                self._scalars(f"fusion/{quantity}/{sensor}", index, by_sensor[quantity][s])
+            self._scalars(f"fusion/swapped/{sensor}", index, derived.swapped[s][:, None])
+            capped = derived.capped[s]  # (n, J)
+            rows = np.flatnonzero(capped.any(axis=1))  # only frames with a flag
             if len(rows):
-                values = np.where(capped[rows, s], 1.0, np.nan)
+                values = np.where(capped[rows], 1.0, np.nan)
                 self._scalars(
                     f"fusion/capped/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
                 )
-        seen = np.isfinite(noise)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for flag, mask in (("capped", capped), ("discontinuous", discontinuous)):
-                share = mask.sum(axis=2) / seen.sum(axis=2)  # NaN: the sensor saw nothing
-                self._scalars(f"fusion/{flag}_share", index, share)
+        for flag, share in zip(("capped", "discontinuous"), derived.shares, strict=True):
+            self._scalars(f"fusion/{flag}_share", index, share)  # NaN: the sensor saw nothing
         fused_noise = chunk["primary.fused_noise"].astype(np.float64)
         per_joint = {
-            "fast": fast,
+            "fast": chunk["primary.fast"].astype(bool),
             "fused_noise": 100 * np.sqrt(fused_noise),
             "innovation": 100 * vector_norm(chunk["primary.innovation"]),
         }
         for quantity, values in per_joint.items():
             self._scalars(f"fusion/{quantity}", index, values)
         focus = f"focus/{self.focus_name}"
-        for quantity in ("weight", "noise", "d2", "vote"):
-            self._scalars(f"{focus}/{quantity}", index, per_sensor[quantity][:, :, self.focus])
+        for quantity in ("weight", "noise", "d2", "vote"):  # (n, S) each
+            self._scalars(f"{focus}/{quantity}", index, by_sensor[quantity][:, :, self.focus].T)
 
     def _send_errors(
         self, index: list[rr.TimeColumn], t_ns: np.ndarray, chunk: dict[str, np.ndarray]
@@ -563,48 +547,12 @@ def mirror_permutation(skeleton: SkeletonModel) -> np.ndarray:
     return perm
 
 
-def sensor_major(values: np.ndarray, dtype: type | None = None) -> np.ndarray:
-    """(S, n, ...) contiguous copy of an (n, S, ...) array (cast to ``dtype`` when given, in
-    the same pass): every sensor's slice is then contiguous, so sending it copies nothing."""
-    return np.ascontiguousarray(np.swapaxes(values, 0, 1), dtype=dtype)
-
-
 def vector_norm(vectors: np.ndarray) -> np.ndarray:
     """(...) the Euclidean length of each (..., 3) vector: what ``np.linalg.norm(v, axis=-1)``
     gives (the same sum of the squares in the same order, bit for bit), without numpy's slow
     reduction over a trailing axis of three."""
     x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
     return np.sqrt(x * x + y * y + z * z)
-
-
-def observation_weights(noise: np.ndarray) -> np.ndarray:
-    """(..., S, J) each observation's share of its fused joint's information: its inverse
-    noise over the sum over sensors (inverse-variance fusion weighs exactly so), summing to 1
-    over the sensors that observed the joint; NaN where a sensor did not observe it (or no
-    sensor did). Methods without a noise model (NaN noise everywhere) get NaN."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        information = np.where(np.isfinite(noise) & (noise > 0), 1.0 / noise, 0.0)
-        total = information.sum(axis=-2, keepdims=True)
-        weights = information / total
-    weights[~np.isfinite(noise)] = np.nan
-    return np.where(total > 0, weights, np.nan)
-
-
-def noise_sd_cm(noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The noise as a standard deviation in cm, capped at `NOISE_SD_CAP_CM`, and the mask of
-    the capped observations (NaN stays NaN and is never capped)."""
-    with np.errstate(invalid="ignore"):
-        sd = 100 * np.sqrt(noise)
-        capped = sd > NOISE_SD_CAP_CM
-    return np.where(capped, NOISE_SD_CAP_CM, sd), capped
-
-
-def discontinuous_observations(vote: np.ndarray, fast: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """(n, S, J) observations Algorithm I step 3 ruled discontinuous: the vote disagrees with
-    the joint's class (moved in a slow joint, still in a fast one), so the observation took
-    the joint's largest noise. Only cast votes count (+1 or -1)."""
-    cast = (vote != 0) & np.isfinite(noise)
-    return cast & ((vote > 0) != fast[:, None, :])
 
 
 def size_report(path: Path) -> dict[str, int]:

@@ -1,0 +1,212 @@
+"""What a recording shows of each sensor's observations, derived from a chunk in one pass.
+
+Per chunk of n frames the recorder logs, for each of S sensors and J joints, sensor-major (a
+sensor's (n, J) slice contiguous, so sending it copies nothing):
+
+- **weight**: the observation's share of its fused joint's information, its inverse noise
+  over the sum over the sensors (inverse-variance fusion weighs exactly so), summing to 1
+  over the sensors that observed the joint; NaN where the sensor did not observe it, or no
+  sensor did (methods without a noise model, whose noise is NaN everywhere, get NaN);
+- **radius** of the sensor's point: ``SENSOR_RADIUS_MIN`` plus the span up to
+  ``SENSOR_RADIUS_FULL`` times the weight of the joint the point was fused into (its mirror
+  joint when the sensor's skeleton was swapped), clipped to [0, 1], NaN as 0;
+- **noise** as a standard deviation in cm, ``100 sqrt(noise)``, shown as the display cap
+  above it (and flagged capped); NaN stays NaN and is never capped, an infinite noise (an
+  observation gated out) is capped;
+- d2, the vote, theta in cm and the tracking state, as float64;
+
+and per frame and sensor the share of its observed joints (finite noise) capped and
+discontinuous (a cast vote, +1 or -1, against the joint's fast/slow class: Algorithm I step
+3 gave it the joint's largest noise), NaN where it observed none. In numpy that was some
+twenty passes and temporaries over (n, S, J) arrays, about a fifth of the recorder's own
+work, most of it holding the GIL the next block's fusing needs; `derive` does it in one
+compiled pass that releases the GIL, and the tests check it bit for bit against those numpy
+expressions.
+
+numba is imported, and the pass compiled (once per machine, numba's cache), at the first
+`derive`, not with this module.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from kinlog.record.blueprint import SENSOR_RADIUS_FULL, SENSOR_RADIUS_MIN
+
+QUANTITIES = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
+"""The per-sensor quantities of `Derived.quantities`, in its order (`PER_SENSOR`)."""
+
+
+class Derived(NamedTuple):
+    """One chunk's per-sensor display arrays, sensor-major."""
+
+    positions: np.ndarray
+    """(S, n, J, 3) float64 each sensor's observed positions."""
+    observed: np.ndarray
+    """(S, n, J) bool: valid and finite."""
+    radii: np.ndarray
+    """(S, n, J) float32 each point's radius: its weight in the joint it was fused into (its
+    mirror joint when the sensor was swapped)."""
+    quantities: np.ndarray
+    """(len(QUANTITIES), S, n, J) float64: weight, noise sd (cm, capped), d2, vote, theta
+    (cm), tracking state."""
+    capped: np.ndarray
+    """(S, n, J) bool: the noise sd was above the display cap."""
+    swapped: np.ndarray
+    """(S, n) float64: 1 where the sensor's skeleton was mirrored."""
+    shares: np.ndarray
+    """(2, n, S) float64: the share of each sensor's observed joints capped, and
+    discontinuous (NaN where the sensor observed none)."""
+
+
+class Diagnostics(NamedTuple):
+    """The primary method's intermediates the diagnostics show, (n, S, J) each but ``fast``
+    (n, J)."""
+
+    tracking: np.ndarray
+    vote: np.ndarray
+    fast: np.ndarray
+    d2: np.ndarray
+    theta: np.ndarray
+
+
+_NONE = (np.zeros((0, 0, 0), np.uint8), np.zeros((0, 0, 0), np.int8), np.zeros((0, 0), bool),
+         np.zeros((0, 0, 0)), np.zeros((0, 0, 0)))  # fmt: skip
+"""`Diagnostics` placeholders for a recording without diagnostics (never read)."""
+
+
+def derive(
+    positions: np.ndarray,
+    valid: np.ndarray,
+    noise: np.ndarray,
+    swapped: np.ndarray,
+    mirror: np.ndarray,
+    cap_cm: float,
+    diagnostics: Diagnostics | None = None,
+) -> Derived:
+    """`Derived` of one chunk: ``positions`` (n, S, J, 3), ``valid`` and ``noise`` (n, S, J),
+    ``swapped`` (n, S), the skeleton's left/right ``mirror`` permutation (J,) and ``cap_cm``,
+    the noise sd's display cap. Without ``diagnostics`` only the positions, ``observed`` and
+    the radii are derived (the other fields are empty)."""
+    n, n_sensors, n_joints = noise.shape
+    shape = (n_sensors, n, n_joints) if diagnostics is not None else (0, 0, 0)
+    out = Derived(
+        np.empty((n_sensors, n, n_joints, 3)),
+        np.empty((n_sensors, n, n_joints), dtype=np.bool_),
+        np.empty((n_sensors, n, n_joints), dtype=np.float32),
+        np.empty((len(QUANTITIES), *shape)),
+        np.empty(shape, dtype=np.bool_),
+        np.empty(shape[:2]),
+        np.empty((2, shape[1], shape[0])),
+    )
+    given = diagnostics or Diagnostics(*_NONE)
+    _compiled()(
+        *(np.ascontiguousarray(a) for a in (positions, valid, noise, swapped, *given)),
+        np.ascontiguousarray(mirror, dtype=np.int64),
+        float(cap_cm),
+        SENSOR_RADIUS_MIN,
+        SENSOR_RADIUS_FULL - SENSOR_RADIUS_MIN,
+        diagnostics is not None,
+        *out,
+    )
+    return out
+
+
+def _derive(
+    positions: np.ndarray,
+    valid: np.ndarray,
+    noise: np.ndarray,
+    swapped: np.ndarray,
+    tracking: np.ndarray,
+    vote: np.ndarray,
+    fast: np.ndarray,
+    d2: np.ndarray,
+    theta: np.ndarray,
+    mirror: np.ndarray,
+    cap_cm: float,
+    radius_min: float,
+    radius_span: float,
+    diagnostics: bool,
+    out_positions: np.ndarray,
+    out_observed: np.ndarray,
+    out_radii: np.ndarray,
+    out_quantities: np.ndarray,
+    out_capped: np.ndarray,
+    out_swapped: np.ndarray,
+    out_shares: np.ndarray,
+) -> None:
+    """`derive`'s pass, compiled by numba (nopython, nogil, cached on disk); each line is
+    the numpy definition it replaces, element by element in the same order of operations."""
+    n, n_sensors, n_joints = noise.shape
+    weight = np.empty((n_sensors, n_joints))
+    for i in range(n):
+        for j in range(n_joints):  # observation_weights: inverse noise over its sum
+            total = 0.0
+            for s in range(n_sensors):
+                v = noise[i, s, j]
+                information = 1.0 / v if np.isfinite(v) and v > 0 else 0.0
+                weight[s, j] = information
+                total += information
+            for s in range(n_sensors):
+                if total > 0 and np.isfinite(noise[i, s, j]):
+                    weight[s, j] = weight[s, j] / total
+                else:
+                    weight[s, j] = np.nan
+        for s in range(n_sensors):
+            mirrored = swapped[i, s]
+            capped_count, discontinuous_count, seen = 0, 0, 0
+            for j in range(n_joints):
+                x, y, z = positions[i, s, j, 0], positions[i, s, j, 1], positions[i, s, j, 2]
+                out_positions[s, i, j, 0] = x
+                out_positions[s, i, j, 1] = y
+                out_positions[s, i, j, 2] = z
+                out_observed[s, i, j] = (
+                    valid[i, s, j] and np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
+                )
+                # weight_radius of the weight of the joint this point was fused into
+                w = weight[s, mirror[j]] if mirrored else weight[s, j]
+                share = 0.0 if np.isnan(w) else min(max(w, 0.0), 1.0)
+                out_radii[s, i, j] = np.float32(radius_min + radius_span * share)
+                if not diagnostics:
+                    continue
+                v = noise[i, s, j]  # noise_sd_cm: sd in cm, capped for display
+                sd = 100.0 * np.sqrt(v)
+                capped = sd > cap_cm
+                out_capped[s, i, j] = capped
+                out_quantities[0, s, i, j] = weight[s, j]
+                out_quantities[1, s, i, j] = cap_cm if capped else sd
+                out_quantities[2, s, i, j] = d2[i, s, j]
+                cast = np.float64(vote[i, s, j])
+                out_quantities[3, s, i, j] = cast
+                out_quantities[4, s, i, j] = 100.0 * theta[i, s, j]
+                out_quantities[5, s, i, j] = np.float64(tracking[i, s, j])
+                if capped:  # an infinite noise (gated out) is capped, and not seen
+                    capped_count += 1
+                if np.isfinite(v):
+                    seen += 1
+                    # discontinuous_observations: a cast vote against the joint's class
+                    if cast != 0 and (cast > 0) != fast[i, j]:
+                        discontinuous_count += 1
+            if not diagnostics:
+                continue
+            out_swapped[s, i] = 1.0 if mirrored else 0.0
+            if seen:
+                out_shares[0, i, s] = capped_count / seen
+                out_shares[1, i, s] = discontinuous_count / seen
+            else:  # as numpy divides the counts: NaN for 0 / 0, infinity for k / 0
+                out_shares[0, i, s] = np.inf if capped_count else np.nan
+                out_shares[1, i, s] = np.nan  # nothing seen, nothing discontinuous
+
+
+_KERNEL: list[Any] = []
+
+
+def _compiled() -> Any:
+    """`_derive` compiled, on first use (importing numba then, once per process)."""
+    if not _KERNEL:
+        numba = importlib.import_module("numba")
+        _KERNEL.append(numba.njit(cache=True, nogil=True)(_derive))
+    return _KERNEL[0]
