@@ -8,6 +8,7 @@ their keypoint ids, ``ViewCoordinates`` from the stream's convention, and the ``
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -59,23 +60,34 @@ def hide_labels(rec: rr.RecordingStream, path: str, radius: float | None = None)
     )
 
 
-class ArrowBatch:
-    """A component batch that is a ready Arrow array (Rerun's ``ComponentBatchLike``): the
-    recorder builds its columns' arrays from numpy directly, without copying them. The
-    component batches (``rrc.ScalarBatch`` and the like) copy every value once more
-    (``np.asarray(...).flatten()``) and check it, on a few thousand columns a recording."""
+class ListColumn(rr.ComponentColumn):
+    """A component column of rows cut from one Arrow array by offsets, its list array built
+    once here. The recorder builds its columns' arrays from numpy directly, without copying
+    them: Rerun's component batches (``rrc.ScalarBatch`` and the like) copy every value once
+    more and check it, and ``rr.ComponentColumn`` converts its numpy offsets to Arrow at
+    every send, which costs a quarter of sending a column (a recording sends a few thousand).
+    Only the two methods ``send_columns`` calls are provided."""
 
-    def __init__(self, array: pa.Array) -> None:
-        self.array = array
+    def __init__(self, descriptor: Any, values: pa.Array, offsets: pa.Array) -> None:
+        # not ComponentColumn.__init__: it would wrap ``values`` for a partition never made
+        self.descriptor = descriptor
+        self._rows = pa.ListArray.from_arrays(offsets, values)
 
     def as_arrow_array(self) -> pa.Array:
-        return self.array
+        return self._rows
 
 
-def arrow_column(descriptor: Any, values: pa.Array, offsets: np.ndarray) -> rr.ComponentColumn:
+def arrow_column(descriptor: Any, values: pa.Array, offsets: pa.Array) -> ListColumn:
     """A component column of ``len(offsets) - 1`` rows, row i holding
-    ``values[offsets[i]:offsets[i + 1]]``."""
-    return rr.ComponentColumn(descriptor, ArrowBatch(values), offsets=offsets)
+    ``values[offsets[i]:offsets[i + 1]]`` (``offsets``: an Arrow int32 array)."""
+    return ListColumn(descriptor, values, offsets)
+
+
+@functools.lru_cache(maxsize=64)
+def even_offsets(n_rows: int, per_row: int) -> pa.Array:
+    """Arrow int32 ``0, k, 2k, ..., n k``: the offsets of n rows of k values each, made once
+    per shape (every scalar column of a chunk has the same)."""
+    return pa.array(np.arange(n_rows + 1, dtype=np.int32) * per_row)
 
 
 def _values(array: np.ndarray, dtype: pa.DataType) -> pa.Array:
@@ -110,8 +122,9 @@ def send_skeleton(
     n_rows, n_joints = present.shape
     # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
     # point can be dropped (partition(lengths) silently drops those beyond a short sum)
-    offsets = np.zeros(n_rows + 1, dtype=np.int32)
-    np.cumsum(np.count_nonzero(present, axis=1), out=offsets[1:])
+    counts = np.zeros(n_rows + 1, dtype=np.int32)
+    np.cumsum(np.count_nonzero(present, axis=1), out=counts[1:])
+    offsets = pa.array(counts)  # once for the three or four columns
     taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0).astype(np.float32)
     positions = pa.FixedSizeListArray.from_arrays(
         pa.array(taken.reshape(-1), type=pa.float32()), type=_POSITION3D
@@ -158,8 +171,7 @@ def scalar_columns(values: np.ndarray) -> list[rr.ComponentColumn]:
     if values.ndim != 2:
         raise ValueError(f"scalars need a (frames, series) array, got shape {values.shape}")
     n, k = values.shape
-    offsets = np.arange(n + 1, dtype=np.int32) * k
-    return [arrow_column(_SCALARS.descriptor_scalars(), _values(values, _F64), offsets)]
+    return [arrow_column(_SCALARS.descriptor_scalars(), _values(values, _F64), even_offsets(n, k))]
 
 
 _POINTS, _SCALARS = rr.Points3D, rr.Scalars
