@@ -103,8 +103,11 @@ def derive(
         np.empty((2, shape[1], shape[0])),
     )
     given = diagnostics or Diagnostics(*_NONE)
+    floats, flags = np.float64, np.bool_  # the kernel's types (the counts keep theirs)
+    types = (floats, flags, floats, flags, None, None, flags, floats, floats)
+    arrays = (positions, valid, noise, swapped, *given)
     _compiled()(
-        *(np.ascontiguousarray(a) for a in (positions, valid, noise, swapped, *given)),
+        *(np.ascontiguousarray(a, dtype=t) for a, t in zip(arrays, types, strict=True)),
         np.ascontiguousarray(mirror, dtype=np.int64),
         float(cap_cm),
         SENSOR_RADIUS_MIN,
