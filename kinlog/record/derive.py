@@ -29,12 +29,12 @@ numba is imported, and the pass compiled (once per machine, numba's cache), at t
 
 from __future__ import annotations
 
-import importlib
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from kinlog.record.blueprint import SENSOR_RADIUS_FULL, SENSOR_RADIUS_MIN
+from kinlog.session.placing import lazily_compiled
 
 QUANTITIES = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
 """The per-sensor quantities of `Derived.quantities`, in its order (`PER_SENSOR`)."""
@@ -106,7 +106,7 @@ def derive(
     floats, flags = np.float64, np.bool_  # the kernel's types (the counts keep theirs)
     types = (floats, flags, floats, flags, None, None, flags, floats, floats)
     arrays = (positions, valid, noise, swapped, *given)
-    _compiled()(
+    _kernel(
         *(np.ascontiguousarray(a, dtype=t) for a, t in zip(arrays, types, strict=True)),
         np.ascontiguousarray(mirror, dtype=np.int64),
         float(cap_cm),
@@ -204,12 +204,4 @@ def _derive(
                 out_shares[1, i, s] = np.nan  # nothing seen, nothing discontinuous
 
 
-_KERNEL: list[Any] = []
-
-
-def _compiled() -> Any:
-    """`_derive` compiled, on first use (importing numba then, once per process)."""
-    if not _KERNEL:
-        numba = importlib.import_module("numba")
-        _KERNEL.append(numba.njit(cache=True, nogil=True)(_derive))
-    return _KERNEL[0]
+_kernel = lazily_compiled(_derive)

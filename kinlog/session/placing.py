@@ -21,6 +21,7 @@ session or asking the CLI for help does not pay for it.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -45,8 +46,7 @@ def place(
     ``rows`` are written."""
     if len(rows) != len(points) or len(rows) != len(tracking):
         raise ValueError(f"{len(rows)} target rows for {len(points)} source rows")
-    kernel = _compiled()
-    kernel(
+    _place(
         points,
         tracking,
         np.ascontiguousarray(joints, dtype=np.int64),
@@ -81,12 +81,19 @@ def _place_rows(
             tracking_out[r, j] = tracking[i, source]
 
 
-_KERNEL: list[Any] = []
+def lazily_compiled(function: Callable[..., None]) -> Callable[..., None]:
+    """``function`` compiled by numba (nopython, nogil, cached on disk) at its first call, not
+    before: numba is imported then, once per process, so importing the module that defines a
+    kernel costs nothing (the recorder's `kinlog.record.derive` uses it too)."""
+    compiled: list[Callable[..., None]] = []
+
+    def call(*args: Any) -> None:
+        if not compiled:
+            numba = importlib.import_module("numba")
+            compiled.append(numba.njit(cache=True, nogil=True)(function))
+        compiled[0](*args)
+
+    return call
 
 
-def _compiled() -> Any:
-    """`_place_rows` compiled, on first use (importing numba then, once per process)."""
-    if not _KERNEL:
-        numba = importlib.import_module("numba")
-        _KERNEL.append(numba.njit(cache=True, nogil=True)(_place_rows))
-    return _KERNEL[0]
+_place = lazily_compiled(_place_rows)
