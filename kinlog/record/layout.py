@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import rerun as rr
+import rerun.chunk as rrc
 
 from converters.schema import COORDINATES
 from converters.skeletons import SkeletonModel
@@ -97,18 +98,16 @@ def _values(array: np.ndarray, dtype: pa.DataType) -> pa.Array:
     return pa.array(flat, type=dtype)
 
 
-def send_skeleton(
-    rec: rr.RecordingStream,
-    path: str,
-    indexes: list[rr.TimeColumn],
+def skeleton_columns(
     points: np.ndarray,
     present: np.ndarray,
     class_id: int,
     radii: np.ndarray | None = None,
-) -> None:
+) -> list[rr.ComponentColumn]:
     """One Points3D row per frame with the present joints only (points (n, J, 3), present
-    (n, J)), keypoint ids and one class, sent as columns; ``radii`` (n, J), when given, sizes
-    each point (the recorder shows a sensor joint's weight that way).
+    (n, J)), keypoint ids and one class, as the columns of one ``send_columns``; ``radii``
+    (n, J), when given, sizes each point (the recorder shows a sensor joint's weight that
+    way).
 
     The columns are what ``rr.Points3D.columns(...).partition(lengths)`` makes (the same
     Arrow types, Position3D float32 triples, KeypointId and ClassId uint16, Radius float32),
@@ -130,7 +129,7 @@ def send_skeleton(
         pa.array(taken.reshape(-1), type=pa.float32()), type=_POSITION3D
     )
     keypoint_ids = joint_ids(n_joints, n_rows).take(flat)  # flat % n_joints, 8x faster
-    columns = [
+    columns: list[rr.ComponentColumn] = [
         arrow_column(_POINTS.descriptor_positions(), positions, offsets),
         arrow_column(_POINTS.descriptor_keypoint_ids(), pa.array(keypoint_ids, _U16), offsets),
         arrow_column(
@@ -142,7 +141,42 @@ def send_skeleton(
     if radii is not None:
         sizes = np.ascontiguousarray(radii).reshape(-1).take(flat)
         columns.append(arrow_column(_POINTS.descriptor_radii(), _values(sizes, _F32), offsets))
+    return columns
+
+
+def send_skeleton(
+    rec: rr.RecordingStream,
+    path: str,
+    indexes: list[rr.TimeColumn],
+    points: np.ndarray,
+    present: np.ndarray,
+    class_id: int,
+    radii: np.ndarray | None = None,
+) -> None:
+    """`skeleton_columns` of ``points`` sent to ``path`` on ``indexes``."""
+    columns = skeleton_columns(points, present, class_id, radii)
     rec.send_columns(path, indexes=indexes, columns=columns)
+
+
+class ChunkBatch:
+    """Column sets made into Rerun chunks as they come (`rrc.Chunk.from_columns`, the chunk
+    ``send_columns`` makes) and sent together by one ``send_chunks``: measured, 62 + 15 us a
+    column set against 109 us for ``send_columns`` each (a recording sends 64 a chunk of
+    frames)."""
+
+    def __init__(self) -> None:
+        self._chunks: list[rrc.Chunk] = []
+
+    def add(
+        self, path: str, indexes: list[rr.TimeColumn], columns: list[rr.ComponentColumn]
+    ) -> None:
+        self._chunks.append(rrc.Chunk.from_columns(path, indexes, columns))
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        """Send what was added, in its order, and start afresh."""
+        if self._chunks:
+            rec.send_chunks(self._chunks)
+            self._chunks = []
 
 
 _JOINT_IDS: dict[int, np.ndarray] = {}

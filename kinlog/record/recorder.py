@@ -26,10 +26,11 @@ from kinlog.record import blueprint as style
 from kinlog.record.blueprint import Scene, blueprint
 from kinlog.record.derive import QUANTITIES, Derived, Diagnostics, derive
 from kinlog.record.layout import (
+    ChunkBatch,
     hide_labels,
     scalar_columns,
-    send_skeleton,
     skeleton_class,
+    skeleton_columns,
     time_indexes,
     view_coordinates,
 )
@@ -145,6 +146,7 @@ class Recorder:
         self.focus = focus_index(self.skeleton, options.focus_joint)
         self.focus_name = self.skeleton.joints[self.focus]
         self.mirror = mirror_permutation(self.skeleton)
+        self.queued = ChunkBatch()
 
     # -- static setup, logged once -------------------------------------------------------
     def log_static(self) -> None:
@@ -373,14 +375,21 @@ class Recorder:
         path = f"world/fused/body_{body}/skeleton"
         hide_labels(self.rec, path, style.FUSED_RADIUS)
         self._send_skeleton(path, index, estimate, finite_xyz(estimate), 100)
+        self._send_queued()
         return len(estimate)
 
     def _indexes(self, frames: np.ndarray | None, t_ns: np.ndarray) -> list[rr.TimeColumn]:
         return time_indexes(frames, t_ns, self.plan.grid.anchor_ns)
 
-    def _send(self, path: str, indexes: list[rr.TimeColumn], columns: object) -> None:
-        self.rec.send_columns(path, indexes=indexes, columns=columns)  # type: ignore[arg-type]
+    def _send(
+        self, path: str, indexes: list[rr.TimeColumn], columns: list[rr.ComponentColumn]
+    ) -> None:
+        """Queue a column set for `_send_queued` (a chunk of frames goes out in one call)."""
+        self.queued.add(path, indexes, columns)
         self.entities.add(path)
+
+    def _send_queued(self) -> None:
+        self.queued.send(self.rec)
 
     def _scalars(self, path: str, index: list[rr.TimeColumn], values: np.ndarray) -> None:
         self._send(path, index, scalar_columns(values))
@@ -427,6 +436,7 @@ class Recorder:
             self._send_diagnostics(frames, t_ns, index, chunk, derived)
         if self.truth is not None:
             self._send_errors(index, t_ns, chunk)
+        self._send_queued()
         return len(frames)
 
     def _send_skeleton(
@@ -438,8 +448,7 @@ class Recorder:
         class_id: int,
         radii: np.ndarray | None = None,
     ) -> None:
-        send_skeleton(self.rec, path, index, points, present, class_id, radii)
-        self.entities.add(path)
+        self._send(path, index, skeleton_columns(points, present, class_id, radii))
 
     def _send_diagnostics(
         self,
@@ -509,6 +518,7 @@ class Recorder:
                 self._send_skeleton(
                     "world/mocap/skeleton", self._indexes(None, t_ns), points, present, 200 + m
                 )
+                self._send_queued()
                 self.session.release_pages()
 
 
