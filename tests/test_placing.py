@@ -89,3 +89,16 @@ def test_gather_leaves_missing_rows_nan_and_untracked() -> None:
     assert local[0].tolist() == [[3.0, 2.0, 0.0], [3.0, 0.0, 0.0]]
     assert (tracking_array(table)[[3, 0]][:, [2, 0]] == tracking[[0, 2]]).all()
     assert positions_array(table).shape == (4, 3, 3)
+
+
+def test_place_refuses_indices_outside_its_arrays() -> None:
+    """The compiled loop checks no index, so `place` checks them first."""
+    points = np.zeros((2, 3, 3), dtype=np.float32)
+    tracking = np.zeros((2, 3), np.uint8)
+    out, out_tracking = np.empty((4, 2, 3)), np.empty((4, 2), np.uint8)
+    with pytest.raises(ValueError, match="joint index outside the source's 3 joints"):
+        place(points, tracking, np.array([0, 3]), np.arange(2), np.eye(4), out, out_tracking)
+    with pytest.raises(ValueError, match="target row outside the 4 output rows"):
+        place(points, tracking, np.array([0, 2]), np.array([1, 4]), np.eye(4), out, out_tracking)
+    with pytest.raises(ValueError, match="outputs"):
+        place(points, tracking, np.array([0, 2]), np.arange(2), np.eye(4), out[:, :1], out_tracking)

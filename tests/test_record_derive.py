@@ -133,3 +133,18 @@ def test_derive_by_hand_and_without_diagnostics() -> None:
     assert theta.tolist() == [5.0, 5.0]
     # the joint is slow: sensor 0 voted "moved" (discontinuous), sensor 1 "still" (not)
     assert full.shares[1, 0].tolist() == [1.0, 0.0] and full.shares[0, 0].tolist() == [1.0, 1.0]
+
+
+def test_derive_refuses_shapes_that_do_not_match() -> None:
+    """The compiled pass checks no index, so `derive` checks the shapes first."""
+    chunk = a_chunk(0)
+    with pytest.raises(ValueError, match="swapped is"):
+        derive(chunk["positions"], chunk["valid"], chunk["noise"], chunk["swapped"][:, :2],
+               np.arange(6), NOISE_SD_CAP_CM)  # fmt: skip
+    with pytest.raises(ValueError, match="mirror names a joint outside"):
+        derive(chunk["positions"], chunk["valid"], chunk["noise"], chunk["swapped"],
+               np.array([0, 1, 2, 3, 4, 6]), NOISE_SD_CAP_CM)  # fmt: skip
+    short = diagnostics_of(chunk)._replace(fast=chunk["fast"][:, :3])
+    with pytest.raises(ValueError, match="fast is"):
+        derive(chunk["positions"], chunk["valid"], chunk["noise"], chunk["swapped"],
+               np.arange(6), NOISE_SD_CAP_CM, short)  # fmt: skip

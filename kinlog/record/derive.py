@@ -92,6 +92,19 @@ def derive(
     the noise sd's display cap. Without ``diagnostics`` only the positions, ``observed`` and
     the radii are derived (the other fields are empty)."""
     n, n_sensors, n_joints = noise.shape
+    # the compiled loop checks no index: the shapes it relies on are checked here
+    expected = {"positions": (n, n_sensors, n_joints, 3), "valid": noise.shape,
+                "swapped": (n, n_sensors), "mirror": (n_joints,)}  # fmt: skip
+    given = {"positions": positions, "valid": valid, "swapped": swapped, "mirror": mirror}
+    if diagnostics is not None:
+        per_observation = {q: noise.shape for q in ("tracking", "vote", "d2", "theta")}
+        expected |= {"fast": (n, n_joints)} | per_observation
+        given |= diagnostics._asdict()
+    for name, array in given.items():
+        if np.shape(array) != expected[name]:
+            raise ValueError(f"derive: {name} is {np.shape(array)}, expected {expected[name]}")
+    if n_joints and not 0 <= np.min(mirror) <= np.max(mirror) < n_joints:
+        raise ValueError("derive: mirror names a joint outside the skeleton")
     shape = (n_sensors, n, n_joints) if diagnostics is not None else (0, 0, 0)
     out = Derived(
         np.empty((n_sensors, n, n_joints, 3)),
@@ -102,10 +115,10 @@ def derive(
         np.empty(shape[:2]),
         np.empty((2, shape[1], shape[0])),
     )
-    given = diagnostics or Diagnostics(*_NONE)
+    inputs = diagnostics or Diagnostics(*_NONE)
     floats, flags = np.float64, np.bool_  # the kernel's types (the counts keep theirs)
     types = (floats, flags, floats, flags, None, None, flags, floats, floats)
-    arrays = (positions, valid, noise, swapped, *given)
+    arrays = (positions, valid, noise, swapped, *inputs)
     _kernel(
         *(np.ascontiguousarray(a, dtype=t) for a, t in zip(arrays, types, strict=True)),
         np.ascontiguousarray(mirror, dtype=np.int64),

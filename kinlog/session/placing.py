@@ -46,6 +46,16 @@ def place(
     ``rows`` are written."""
     if len(rows) != len(points) or len(rows) != len(tracking):
         raise ValueError(f"{len(rows)} target rows for {len(points)} source rows")
+    # the compiled loop checks no index: what it reads and writes is checked here
+    n_joints = len(joints)
+    if points.shape[2:] != (3,) or tracking.shape != points.shape[:2]:
+        raise ValueError(f"points {points.shape} and tracking {tracking.shape} do not match")
+    if positions.shape[1:] != (n_joints, 3) or tracking_out.shape != positions.shape[:2]:
+        raise ValueError(f"outputs {positions.shape} / {tracking_out.shape} for {n_joints} joints")
+    if n_joints and not 0 <= np.min(joints) <= np.max(joints) < points.shape[1]:
+        raise ValueError(f"joint index outside the source's {points.shape[1]} joints")
+    if len(rows) and not 0 <= np.min(rows) <= np.max(rows) < len(positions):
+        raise ValueError(f"target row outside the {len(positions)} output rows")
     _place(
         points,
         tracking,
