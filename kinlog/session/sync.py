@@ -68,7 +68,7 @@ class SourceFrames:
 
     name: str
     times_ns: np.ndarray  # (F,) int64 session-clock time of each frame, ascending
-    rows: np.ndarray  # (F,) int64 row of the frame in the source's table
+    rows: np.ndarray  # (F,) int32 row of the frame in the source's table
     body_id: int | None
     rows_in: int
     unmatched: Counter[str] = field(default_factory=Counter)
@@ -96,7 +96,7 @@ def source_frames(name: str, table: pa.Table, clock_offset_ns: int, body: int | 
     ts = session_times(name, table.column("timestamp_ns").to_numpy(), clock_offset_ns)
     ids = table.column("body_id").to_numpy()
     chosen = (main_body(ids) if body is None else body) if select is None else body
-    frames = SourceFrames(name, np.empty(0, np.int64), np.empty(0, np.int64), chosen, len(ts))
+    frames = SourceFrames(name, np.empty(0, np.int64), np.empty(0, np.int32), chosen, len(ts))
     mine = np.flatnonzero(ids == chosen if select is None else select)
     if len(mine) < len(ts):
         frames.unmatched[OTHER_BODY] = len(ts) - len(mine)
@@ -110,7 +110,7 @@ def source_frames(name: str, table: pa.Table, clock_offset_ns: int, body: int | 
     if not first.all():
         frames.unmatched[DUPLICATE] = int(np.count_nonzero(~first))
     frames.times_ns = t_sorted[first]
-    frames.rows = mine[order][first]
+    frames.rows = mine[order][first].astype(np.int32)  # a table of 2^31 rows is not a session
     return frames
 
 
@@ -208,17 +208,31 @@ class SyncPlan:
 
     grid: Grid
     sources: list[SourceFrames]
-    rows: np.ndarray  # (S, frames) int64 row index into each source's table, -1 if none
-    times_ns: np.ndarray  # (S, frames) int64 the matched frame's session time (0 if none)
+    rows: np.ndarray  # (S, frames) int32 row index into each source's table, -1 if none
     bodies: dict[str, object] = field(default_factory=dict)  # association's summary
+
+    @property
+    def times_ns(self) -> np.ndarray:
+        """(S, frames) int64 the matched frame's session time (0 if none), looked up in the
+        sources' frames when asked (`pairs`): not kept, it would be the plan's largest
+        array after ``rows`` (8 bytes per sensor and grid frame, 4 MB at 60 minutes)."""
+        times = np.zeros(self.rows.shape, dtype=np.int64)
+        for s, src in enumerate(self.sources):
+            matched = self.rows[s] >= 0
+            if matched.any():
+                order = np.argsort(src.rows, kind="stable")
+                where = np.searchsorted(src.rows, self.rows[s, matched], sorter=order)
+                times[s, matched] = src.times_ns[order[where]]
+        return times
 
     def pairs(self) -> dict[str, dict[str, float | int | None]]:
         """Per pair of sensors, their matched frames' timestamp difference (b minus a)."""
         out: dict[str, dict[str, float | int | None]] = {}
+        times = self.times_ns
         for a in range(len(self.sources)):
             for b in range(a + 1, len(self.sources)):
                 both = (self.rows[a] >= 0) & (self.rows[b] >= 0)
-                diff_ms = (self.times_ns[b, both] - self.times_ns[a, both]) / 1e6
+                diff_ms = (times[b, both] - times[a, both]) / 1e6
                 key = f"{self.sources[a].name}/{self.sources[b].name}"
                 matched: dict[str, int | float | None] = {"matched": int(both.sum())}
                 out[key] = matched | (
@@ -287,8 +301,7 @@ def plan_sync(sources: list[SourceFrames], reference: int, rate_hz: float | None
               max_gap_s: float = MAX_GAP_S) -> SyncPlan:  # fmt: skip
     """Match every sensor's frames to the grid: nearest grid time; one frame per grid time."""
     grid = make_grid(sources, reference, rate_hz, max_gap_s)
-    rows = np.full((len(sources), grid.frames), -1, dtype=np.int64)
-    times = np.zeros((len(sources), grid.frames), dtype=np.int64)
+    rows = np.full((len(sources), grid.frames), -1, dtype=np.int32)
     for s, src in enumerate(sources):
         if not len(src.times_ns):
             continue
@@ -298,10 +311,9 @@ def plan_sync(sources: list[SourceFrames], reference: int, rate_hz: float | None
         order = np.lexsort((np.arange(len(k)), distance, k))
         keep = order[np.r_[True, np.diff(k[order]) != 0]]
         rows[s, k[keep]] = src.rows[keep]
-        times[s, k[keep]] = src.times_ns[keep]
         if len(keep) < len(k):
             src.unmatched[COLLISION] += len(k) - len(keep)
-    return SyncPlan(grid, sources, rows, times)
+    return SyncPlan(grid, sources, rows)
 
 
 def coverage_line(coverage: Mapping[str, Any] | None) -> str | None:
