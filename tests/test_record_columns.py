@@ -11,18 +11,8 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 
-from kinlog.record.layout import scalar_columns, send_skeleton, time_indexes
+from kinlog.record.layout import scalar_columns, skeleton_columns
 from kinlog.record.recorder import vector_norm
-
-
-class Captured:
-    """A stand-in RecordingStream that keeps what ``send_columns`` was given."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[str, list[Any], list[Any]]] = []
-
-    def send_columns(self, path: str, indexes: list[Any], columns: list[Any]) -> None:
-        self.sent.append((path, list(indexes), list(columns)))
 
 
 def arrays(columns: Any) -> dict[str, pa.Array]:
@@ -69,18 +59,14 @@ def test_scalar_columns_refuse_a_flat_array() -> None:
 
 
 @pytest.mark.parametrize("with_radii", [False, True])
-def test_send_skeleton_equals_points3d_columns_partitioned(with_radii: bool) -> None:
+def test_skeleton_columns_equal_points3d_columns_partitioned(with_radii: bool) -> None:
     rng = np.random.default_rng(5)
     n, n_joints = 6, 4
     points = rng.standard_normal((n, n_joints, 3))
     present = rng.random((n, n_joints)) < 0.6
     present[3] = False  # a frame without a point: an empty row, not a dropped one
     radii = rng.random((n, n_joints)) if with_radii else None
-    index = time_indexes(np.arange(n), np.arange(n) * 10**7, 0)
-    captured = Captured()
-    send_skeleton(captured, "world/k/skeleton", index, points, present, 7, radii)  # type: ignore[arg-type]
-    ((path, indexes, columns),) = captured.sent
-    assert path == "world/k/skeleton" and indexes == index
+    columns = skeleton_columns(points, present, 7, radii)
     # the definition: the present points frame by frame, their joint index as keypoint id
     keypoints = np.nonzero(present)[1]
     expected = rr.Points3D.columns(

@@ -74,8 +74,8 @@ def log_file(rec: rr.RecordingStream, path: Path, prefix: str = "") -> int:
     from converters.schema import positions_array, tracking_array
     from kinlog.record.layout import (
         hide_labels,
-        send_skeleton,
         skeleton_class,
+        skeleton_columns,
         time_indexes,
         view_coordinates,
     )
@@ -111,13 +111,10 @@ def log_file(rec: rr.RecordingStream, path: Path, prefix: str = "") -> int:
                 if entity not in labelled:  # joint names on hover, not a knot of text
                     hide_labels(rec, entity)
                     labelled.add(entity)
-                send_skeleton(
-                    rec,
+                rec.send_columns(
                     entity,
-                    time_indexes(frames[mine], t_ns[mine], start),
-                    points[mine],
-                    present[mine],
-                    SOURCE_CLASS,
+                    indexes=time_indexes(frames[mine], t_ns[mine], start),
+                    columns=skeleton_columns(points[mine], present[mine], SOURCE_CLASS),
                 )
             rows += batch.num_rows
     return rows

@@ -144,20 +144,6 @@ def skeleton_columns(
     return columns
 
 
-def send_skeleton(
-    rec: rr.RecordingStream,
-    path: str,
-    indexes: list[rr.TimeColumn],
-    points: np.ndarray,
-    present: np.ndarray,
-    class_id: int,
-    radii: np.ndarray | None = None,
-) -> None:
-    """`skeleton_columns` of ``points`` sent to ``path`` on ``indexes``."""
-    columns = skeleton_columns(points, present, class_id, radii)
-    rec.send_columns(path, indexes=indexes, columns=columns)
-
-
 class ChunkBatch:
     """Column sets made into Rerun chunks as they come (`rrc.Chunk.from_columns`, the chunk
     ``send_columns`` makes) and sent together by one ``send_chunks``: measured, 62 + 15 us a
