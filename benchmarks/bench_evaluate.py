@@ -20,7 +20,7 @@ import platform
 import tempfile
 from pathlib import Path
 
-from bench_record import SIMULATE, child  # the same simulated session, the same child runner
+from bench_record import BEST, SIMULATE, child  # the same session, timing loop and runner
 
 MEASURE = """
 import json, time
@@ -32,22 +32,16 @@ methods = {{m: FusionConfig() for m in ("default", "average", "centre")}}
 session = open_session({path!r})
 evaluator = SessionEvaluator(session)
 plan = evaluator.plan
-def best(leg):
-    times = []
-    for _ in range({repeat}):
-        start = time.perf_counter()
-        leg()
-        times.append(time.perf_counter() - start)
-    return min(times)
+""" + BEST + """
 def fuse_only():
     for _ in session.run(methods, plan=plan):
         pass
 best(fuse_only)  # the kernels' cache load, outside every leg
-evaluate_s = best(lambda: evaluator.run(methods))
-fuse_s = best(fuse_only)
+evaluate_s, _ = best(lambda: evaluator.run(methods))
+fuse_s, _ = best(fuse_only)
 ahead = directory.ahead
 directory.ahead = iter  # Session.run without its background thread
-sequential_s = best(lambda: evaluator.run(methods))
+sequential_s, _ = best(lambda: evaluator.run(methods))
 directory.ahead = ahead
 print(json.dumps({{"frames": plan.grid.frames, "evaluate_s": evaluate_s, "fuse_only_s": fuse_s,
                   "sequential_s": sequential_s}}))

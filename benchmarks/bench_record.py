@@ -36,6 +36,18 @@ from kinlog.simulate.writer import simulate_session
 simulate_session({path!r}, builtin_motion("walk_circle", {seconds}, 0), seed=0)
 """
 
+BEST = """
+def best(leg, before=lambda: None):  # each leg {repeat} times in this child: its fastest run
+    times = []  # and the last result (a loaded machine slows some runs, never speeds one up)
+    for _ in range({repeat}):
+        before()  # untimed
+        start = time.perf_counter()
+        result = leg()
+        times.append(time.perf_counter() - start)
+    return min(times), result
+"""
+"""The timing loop of every leg, in a child's code (which imports ``time``)."""
+
 RECORD = """
 import json, os, threading, time
 def status(key):
@@ -50,14 +62,7 @@ from kinlog.evaluate.truth import mocap_truth
 from kinlog.record.recorder import RecordOptions, record_session
 from kinlog.session.directory import open_session
 methods = ("default", "average", "centre")
-def best(leg, before=lambda: None):  # each leg {repeat} times in this child, its fastest
-    times = []  # run (a loaded machine slows some runs, never speeds one up)
-    for _ in range({repeat}):
-        before()  # untimed
-        start = time.perf_counter()
-        result = leg()
-        times.append(time.perf_counter() - start)
-    return min(times), result
+""" + BEST + """
 def fuse_only():
     session = open_session({path!r})
     for _ in session.run(methods, plan=session.plan()):
@@ -68,7 +73,8 @@ def record():
                           truth=mocap_truth(session))
 fuse_s, _ = best(fuse_only)
 # each record starts with no file at its output, as the send leg starts with a new one:
-# replacing the last run's recording made the file system free 190 MB (0.05-0.3 s here)
+# renaming over the last run's 190 MB recording cost 0.05-0.3 s here (ext4 writes the new
+# file's data back on a rename over an old one)
 record_s, summary = best(record, before=lambda: os.path.exists({rrd!r}) and os.remove({rrd!r}))
 peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
 # the two legs record pays beside fusion, each alone: reading the sources onto the grid (and

@@ -15,6 +15,7 @@ from kinlog.evaluate.metrics import json_number
 from kinlog.session.blocks import finite_xyz
 from kinlog.session.directory import SensorView, Session
 from kinlog.session.markers import MarkerMapping, apply_weights
+from kinlog.session.posegraph import apply
 from kinlog.session.sync import SourceFrames, source_frames
 
 MAX_GAP_NS = 50_000_000
@@ -92,7 +93,7 @@ class MocapTruth:
         truth = blend(b.weight, lo, hi, finite_xyz(lo), finite_xyz(hi))
         if (self.transform == np.eye(4)).all():  # no alignment: the product would be a copy
             return truth
-        return truth @ self.transform[:3, :3].T + self.transform[:3, 3]
+        return apply(self.transform, truth)
 
     def _joints(self, rows: np.ndarray) -> np.ndarray:
         """(n, J_fused, 3) fused joints from the mocap ``rows`` (-1: none) by the joint map's
