@@ -131,9 +131,11 @@ def main() -> None:
                         help="runs of each leg in its child; the fastest counts")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        long = measure(Path(tmp), args.minutes, args.repeat)
-        short = measure(Path(tmp), 1.0, args.repeat)
+    with tempfile.TemporaryDirectory() as tmp:  # a folder each: --minutes 1 measures twice
+        (Path(tmp) / "long").mkdir()
+        (Path(tmp) / "short").mkdir()
+        long = measure(Path(tmp) / "long", args.minutes, args.repeat)
+        short = measure(Path(tmp) / "short", 1.0, args.repeat)
     doc = {
         "machine": platform.machine(),
         "repeat": args.repeat,
