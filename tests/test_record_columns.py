@@ -1,6 +1,7 @@
 """The recorder's Rerun columns, built as Arrow arrays on the numpy values, equal what Rerun's
 own archetype path makes of the same data (Arrow type and every value), and its array helpers
-equal the numpy definitions they replace, bit for bit."""
+(the compiled `compact` and `errors` too) equal the numpy definitions they replace, bit for bit
+(the error's mean to a few ulp: numpy sums pairwise)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 
-from kinlog.record.layout import scalar_columns, skeleton_columns
+from kinlog.record.derive import compact, errors
+from kinlog.record.layout import PresentPoints, present_points, scalar_columns, skeleton_columns
 from kinlog.record.recorder import vector_norm
 
 
@@ -91,3 +93,77 @@ def test_vector_norm_is_numpy_norm_bit_for_bit() -> None:
         ours, theirs = vector_norm(v), np.linalg.norm(v, axis=-1)
         assert ours.dtype == theirs.dtype
         assert np.array_equal(ours.view(np.uint8), theirs.view(np.uint8))  # same bits, NaN too
+
+
+def bits(a: np.ndarray | None) -> tuple[object, ...]:
+    """An array's dtype, shape and bytes (NaN equal to itself), or None."""
+    return (None,) if a is None else (a.dtype, a.shape, np.ascontiguousarray(a).tobytes())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compact_is_present_points_bit_for_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n, n_joints = 300, 25
+    points = rng.standard_normal((n, 2, n_joints, 3))[:, 1]  # a sensor's slice: strided
+    points[5, 3, 1], points[6, 0, 2], points[7, 2, 0] = np.nan, np.inf, -np.inf
+    present = rng.random((n, n_joints)) < 0.8
+    present[10], present[11] = False, True  # a frame of no points, one of all
+    present[5, 3] = True  # a present point that is not finite stays (as points[present] keeps it)
+    radii = rng.random((n, n_joints))  # float64: compared as the float32 Rerun sends
+    finite = np.isfinite(points).all(axis=-1)
+    cases = [((points, present, radii), (points, present, radii)),
+             ((points, present), (points, present)),
+             ((points,), (points, finite)),  # no mask: the finite points
+             ((points[:0],), (points[:0], finite[:0]))]  # fmt: skip
+    for ours_args, numpy_args in cases:
+        ours, theirs = compact(*ours_args), present_points(*numpy_args)
+        for field, a, b in zip(PresentPoints._fields, ours, theirs, strict=True):
+            assert bits(a) == bits(b), field
+    # and the columns are the archetype's (test_skeleton_columns_equal_points3d_columns_...)
+    assert compact(points).offsets[-1] == finite.sum()
+
+
+def test_compact_by_hand() -> None:
+    points = np.arange(2 * 3 * 3, dtype=np.float64).reshape(2, 3, 3)
+    points[0, 1, 0] = np.nan
+    kept = compact(points)
+    assert kept.offsets.tolist() == [0, 2, 5]
+    assert kept.joint_ids.tolist() == [0, 2, 0, 1, 2]
+    assert kept.values.tolist() == [[0, 1, 2], [6, 7, 8], [9, 10, 11], [12, 13, 14], [15, 16, 17]]
+    assert kept.values.dtype == np.float32 and kept.radii is None
+
+
+def test_compact_refuses_shapes_that_do_not_match() -> None:
+    points = np.zeros((4, 3, 3))
+    with pytest.raises(ValueError, match="present"):
+        compact(points, np.ones((4, 2), bool))
+    with pytest.raises(ValueError, match="radii"):
+        compact(points, None, np.ones((3, 3)))
+    with pytest.raises(ValueError, match="points"):
+        compact(np.zeros((4, 3)))
+
+
+def test_errors_against_numpy_and_by_hand() -> None:
+    rng = np.random.default_rng(4)
+    estimate, truth = rng.standard_normal((2, 200, 25, 3))
+    truth[3, 4] = np.nan  # a joint without truth: NaN error, left out of the mean
+    truth[9] = np.nan  # a frame without truth: NaN mean, quietly
+    evaluation = np.arange(2, 23)
+    with np.errstate(all="raise"):
+        error_cm, mean = errors(estimate, truth, evaluation)
+    assert np.array_equal(error_cm, 100 * np.linalg.norm(estimate - truth, axis=-1), equal_nan=True)
+    with pytest.warns(RuntimeWarning):  # numpy's: the frame without truth
+        expected = np.nanmean(error_cm[:, evaluation], axis=1)
+    assert mean.shape == (200, 1)
+    np.testing.assert_allclose(mean[:, 0], expected, rtol=1e-14)  # pairwise vs in-order sum
+    assert np.isnan(mean[9, 0]) and not np.isnan(mean[3, 0])
+    # by hand: errors 3-4-5 (5 cm), 6-8-10 (10 cm) and a NaN joint; the mean is 7.5 cm
+    estimate = np.array([[[0.03, 0.04, 0.0], [0.06, 0.0, 0.08], [0.0, 0.0, 0.0]]])
+    truth = np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]])
+    error_cm, mean = errors(estimate, truth, np.array([0, 1, 2]))
+    np.testing.assert_allclose(error_cm[0, :2], [5.0, 10.0], rtol=1e-15)
+    assert np.isnan(error_cm[0, 2]) and mean[0, 0] == pytest.approx(7.5, rel=1e-15)
+    with pytest.raises(ValueError, match="evaluation joint"):
+        errors(estimate, truth, np.array([3]))
+    with pytest.raises(ValueError, match="differ"):
+        errors(estimate, truth[:, :2], np.array([0]))

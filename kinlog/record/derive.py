@@ -34,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kinlog.record.blueprint import SENSOR_RADIUS_FULL, SENSOR_RADIUS_MIN
+from kinlog.record.layout import PresentPoints
 from kinlog.session.placing import lazily_compiled
 
 QUANTITIES = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
@@ -218,3 +219,123 @@ def _derive(
 
 
 _kernel = lazily_compiled(_derive)
+
+
+def compact(
+    points: np.ndarray, present: np.ndarray | None = None, radii: np.ndarray | None = None
+) -> PresentPoints:
+    """`kinlog.record.layout.present_points` in one compiled pass, bit for bit: the points of
+    ``points`` (n, J, 3) where ``present`` (n, J), or, without ``present``, where all three
+    coordinates are finite (a fused estimate, the truth), with ``radii`` (n, J) when given.
+
+    numpy took five passes and a temporary for each (flat indexes, counts, a take, a cast and
+    one more take for the radii, plus the finiteness mask), about a sixth of the recorder's
+    own work on the ~200 skeletons of a 10-minute recording."""
+    n, n_joints = points.shape[:2]
+    if points.shape[2:] != (3,):
+        raise ValueError(f"compact: points are {points.shape}, expected (frames, joints, 3)")
+    for name, array in (("present", present), ("radii", radii)):
+        if array is not None and np.shape(array) != (n, n_joints):
+            raise ValueError(f"compact: {name} is {np.shape(array)}, expected {(n, n_joints)}")
+    values, offsets, ids, sizes = _compact_kernel(
+        np.ascontiguousarray(points, dtype=np.float64),
+        _NO_MASK if present is None else np.ascontiguousarray(present, dtype=np.bool_),
+        present is not None,
+        _NO_RADII if radii is None else np.ascontiguousarray(radii, dtype=np.float32),
+        radii is not None,
+    )
+    return PresentPoints(values, offsets, ids, None if radii is None else sizes)
+
+
+_NO_MASK, _NO_RADII = np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.float32)
+"""`compact`'s placeholders for an absent mask or radii (never read)."""
+
+
+def _compact(
+    points: np.ndarray,
+    present: np.ndarray,
+    use_present: bool,
+    radii: np.ndarray,
+    use_radii: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`compact`'s pass, compiled by numba: count each frame's kept points (the offsets),
+    then write them, their joints and radii, in row-major order."""
+    n, n_joints = points.shape[0], points.shape[1]
+    keep = np.empty((n, n_joints), dtype=np.bool_)
+    offsets = np.empty(n + 1, dtype=np.int32)
+    offsets[0] = 0
+    m = 0
+    for i in range(n):
+        for j in range(n_joints):
+            if use_present:
+                kept = present[i, j]
+            else:  # finite_xyz
+                kept = (np.isfinite(points[i, j, 0]) and np.isfinite(points[i, j, 1])
+                        and np.isfinite(points[i, j, 2]))  # fmt: skip
+            keep[i, j] = kept
+            if kept:
+                m += 1
+        offsets[i + 1] = m
+    values = np.empty((m, 3), dtype=np.float32)
+    ids = np.empty(m, dtype=np.uint16)
+    sizes = np.empty(m if use_radii else 0, dtype=np.float32)
+    k = 0
+    for i in range(n):
+        for j in range(n_joints):
+            if keep[i, j]:
+                values[k, 0] = np.float32(points[i, j, 0])
+                values[k, 1] = np.float32(points[i, j, 1])
+                values[k, 2] = np.float32(points[i, j, 2])
+                ids[k] = j
+                if use_radii:
+                    sizes[k] = radii[i, j]
+                k += 1
+    return values, offsets, ids, sizes
+
+
+_compact_kernel = lazily_compiled(_compact)
+
+
+def errors(
+    estimate: np.ndarray, truth: np.ndarray, evaluation: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's error in cm, ``100 |estimate - truth|`` (n, J) (bit for bit what
+    ``100 * np.linalg.norm(estimate - truth, axis=-1)`` gives), and the mean (n, 1) over the
+    ``evaluation`` joints that have one (``np.nanmean``; summed in joint order, so within a
+    few ulp of numpy's pairwise sum; NaN, quietly, for a frame with none), in one compiled
+    pass instead of five numpy ones and their temporaries."""
+    if estimate.shape != truth.shape or estimate.shape[2:] != (3,):
+        raise ValueError(f"errors: estimate {estimate.shape} and truth {truth.shape} differ")
+    evaluation = np.ascontiguousarray(evaluation, dtype=np.int64)
+    if len(evaluation) and not 0 <= np.min(evaluation) <= np.max(evaluation) < truth.shape[1]:
+        raise ValueError("errors: an evaluation joint outside the skeleton")
+    return _errors_kernel(
+        np.ascontiguousarray(estimate, dtype=np.float64),
+        np.ascontiguousarray(truth, dtype=np.float64),
+        evaluation,
+    )
+
+
+def _errors(
+    estimate: np.ndarray, truth: np.ndarray, evaluation: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`errors`' pass, compiled by numba."""
+    n, n_joints = estimate.shape[0], estimate.shape[1]
+    error_cm = np.empty((n, n_joints))
+    mean = np.empty((n, 1))
+    for i in range(n):
+        for j in range(n_joints):
+            x = estimate[i, j, 0] - truth[i, j, 0]
+            y = estimate[i, j, 1] - truth[i, j, 1]
+            z = estimate[i, j, 2] - truth[i, j, 2]
+            error_cm[i, j] = 100.0 * np.sqrt(x * x + y * y + z * z)
+        total, count = 0.0, 0
+        for j in evaluation:
+            if not np.isnan(error_cm[i, j]):
+                total += error_cm[i, j]
+                count += 1
+        mean[i, 0] = total / count if count else np.nan
+    return error_cm, mean
+
+
+_errors_kernel = lazily_compiled(_errors)

@@ -9,7 +9,7 @@ their keypoint ids, ``ViewCoordinates`` from the stream's convention, and the ``
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -98,50 +98,83 @@ def _values(array: np.ndarray, dtype: pa.DataType) -> pa.Array:
     return pa.array(flat, type=dtype)
 
 
-def skeleton_columns(
-    points: np.ndarray,
-    present: np.ndarray,
-    class_id: int,
-    radii: np.ndarray | None = None,
-) -> list[rr.ComponentColumn]:
-    """One Points3D row per frame with the present joints only (points (n, J, 3), present
-    (n, J)), keypoint ids and one class, as the columns of one ``send_columns``; ``radii``
-    (n, J), when given, sizes each point (the recorder shows a sensor joint's weight that
-    way).
+class PresentPoints(NamedTuple):
+    """The points of a skeleton stream a Points3D column shows: its present joints, frame by
+    frame in row-major order (what ``points[present]`` gives), with the offsets that cut them
+    into frames."""
+
+    values: np.ndarray
+    """(m, 3) float32 the present points."""
+    offsets: np.ndarray
+    """(n + 1,) int32: frame i holds points ``offsets[i]:offsets[i + 1]``."""
+    joint_ids: np.ndarray
+    """(m,) uint16 each point's joint (its keypoint id)."""
+    radii: np.ndarray | None
+    """(m,) float32 each point's radius, when the stream has them."""
+
+
+def present_points(
+    points: np.ndarray, present: np.ndarray, radii: np.ndarray | None = None
+) -> PresentPoints:
+    """`PresentPoints` of ``points`` (n, J, 3) where ``present`` (n, J), with ``radii``
+    (n, J) when given: the numpy definition (the importer's; the recorder's compiled
+    `kinlog.record.derive.compact` equals it bit for bit)."""
+    # the present points in row-major order, as points[present] gives them, taken by flat
+    # index from a contiguous (n * J, 3): a boolean mask over a strided (n, J, 3) is ten
+    # times slower
+    flat = np.flatnonzero(present)
+    n_rows, n_joints = present.shape
+    # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
+    # point can be dropped (partition(lengths) silently drops those beyond a short sum)
+    offsets = np.zeros(n_rows + 1, dtype=np.int32)
+    np.cumsum(np.count_nonzero(present, axis=1), out=offsets[1:])
+    values = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0).astype(np.float32)
+    return PresentPoints(
+        values,
+        offsets,
+        joint_ids(n_joints, n_rows).take(flat),  # flat % n_joints, 8x faster
+        None if radii is None else np.ascontiguousarray(radii, np.float32).reshape(-1).take(flat),
+    )
+
+
+def points_columns(kept: PresentPoints, class_id: int) -> list[rr.ComponentColumn]:
+    """One Points3D row per frame of ``kept``, with keypoint ids, one class and the radii when
+    ``kept`` has them, as the columns of one ``send_columns``.
 
     The columns are what ``rr.Points3D.columns(...).partition(lengths)`` makes (the same
     Arrow types, Position3D float32 triples, KeypointId and ClassId uint16, Radius float32),
     built as Arrow arrays from the frames' offsets directly: that call first cuts every
     component into one-point rows and then cuts them again, which costs more than the
     sending (a recording sends hundreds of these)."""
-    # the present points in row-major order, as points[present] gives them, taken by flat
-    # index from a contiguous (n * J, 3): a boolean mask over a strided (n, J, 3) is ten
-    # times slower (the recorder sends a few hundred of these)
-    flat = np.flatnonzero(present)
-    n_rows, n_joints = present.shape
-    # row i holds points offsets[i]:offsets[i + 1]: the offsets sum the rows' lengths, so no
-    # point can be dropped (partition(lengths) silently drops those beyond a short sum)
-    counts = np.zeros(n_rows + 1, dtype=np.int32)
-    np.cumsum(np.count_nonzero(present, axis=1), out=counts[1:])
-    offsets = pa.array(counts)  # once for the three or four columns
-    taken = np.ascontiguousarray(points).reshape(-1, 3).take(flat, axis=0).astype(np.float32)
+    offsets = pa.array(kept.offsets)  # once for the three or four columns
     positions = pa.FixedSizeListArray.from_arrays(
-        pa.array(taken.reshape(-1), type=pa.float32()), type=_POSITION3D
+        pa.array(kept.values.reshape(-1), type=pa.float32()), type=_POSITION3D
     )
-    keypoint_ids = joint_ids(n_joints, n_rows).take(flat)  # flat % n_joints, 8x faster
+    n_points = len(kept.joint_ids)
     columns: list[rr.ComponentColumn] = [
         arrow_column(_POINTS.descriptor_positions(), positions, offsets),
-        arrow_column(_POINTS.descriptor_keypoint_ids(), pa.array(keypoint_ids, _U16), offsets),
+        arrow_column(_POINTS.descriptor_keypoint_ids(), pa.array(kept.joint_ids, _U16), offsets),
         arrow_column(
             _POINTS.descriptor_class_ids(),
-            pa.array(np.full(len(flat), class_id, dtype=np.uint16), type=_U16),
+            pa.array(np.full(n_points, class_id, dtype=np.uint16), type=_U16),
             offsets,
         ),
     ]
-    if radii is not None:
-        sizes = np.ascontiguousarray(radii).reshape(-1).take(flat)
-        columns.append(arrow_column(_POINTS.descriptor_radii(), _values(sizes, _F32), offsets))
+    if kept.radii is not None:
+        columns.append(arrow_column(_POINTS.descriptor_radii(), _values(kept.radii, _F32), offsets))
     return columns
+
+
+def skeleton_columns(
+    points: np.ndarray,
+    present: np.ndarray,
+    class_id: int,
+    radii: np.ndarray | None = None,
+) -> list[rr.ComponentColumn]:
+    """`points_columns` of the present joints of ``points`` (n, J, 3) (``present`` (n, J)),
+    sized by ``radii`` (n, J) when given (the recorder shows a sensor joint's weight that
+    way)."""
+    return points_columns(present_points(points, present, radii), class_id)
 
 
 class ChunkBatch:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 import uuid
-import warnings
 from collections.abc import Callable, Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -24,13 +23,13 @@ from fusion import FusionConfig
 from kinlog.errors import KinlogError
 from kinlog.record import blueprint as style
 from kinlog.record.blueprint import Scene, blueprint
-from kinlog.record.derive import QUANTITIES, Derived, Diagnostics, derive
+from kinlog.record.derive import QUANTITIES, Derived, Diagnostics, compact, derive, errors
 from kinlog.record.layout import (
     ChunkBatch,
     hide_labels,
+    points_columns,
     scalar_columns,
     skeleton_class,
-    skeleton_columns,
     time_indexes,
     view_coordinates,
 )
@@ -146,6 +145,7 @@ class Recorder:
         self.focus = focus_index(self.skeleton, options.focus_joint)
         self.focus_name = self.skeleton.joints[self.focus]
         self.mirror = mirror_permutation(self.skeleton)
+        self.evaluation = np.asarray(self.skeleton.evaluation, dtype=np.int64)
         self.queued = ChunkBatch()
 
     # -- static setup, logged once -------------------------------------------------------
@@ -371,12 +371,11 @@ class Recorder:
             path = f"world/{sensor}/body_{body}/skeleton"
             hide_labels(self.rec, path)
             self._send_skeleton(path, index, positions[:, s], observed[:, s], s + 1)
-        estimate = chunk["estimate"]
         path = f"world/fused/body_{body}/skeleton"
         hide_labels(self.rec, path, style.FUSED_RADIUS)
-        self._send_skeleton(path, index, estimate, finite_xyz(estimate), 100)
+        self._send_skeleton(path, index, chunk["estimate"], None, 100)
         self._send_queued()
-        return len(estimate)
+        return len(chunk["estimate"])
 
     def _indexes(self, frames: np.ndarray | None, t_ns: np.ndarray) -> list[rr.TimeColumn]:
         return time_indexes(frames, t_ns, self.plan.grid.anchor_ns)
@@ -425,13 +424,7 @@ class Recorder:
             path = (
                 "world/fused/skeleton" if method == primary else f"world/methods/{method}/skeleton"
             )
-            self._send_skeleton(
-                path,
-                index,
-                estimate,
-                finite_xyz(estimate),
-                100 if method == primary else 101,
-            )
+            self._send_skeleton(path, index, estimate, None, 100 if method == primary else 101)
         if self.options.diagnostics:
             self._send_diagnostics(frames, t_ns, index, chunk, derived)
         if self.truth is not None:
@@ -444,11 +437,13 @@ class Recorder:
         path: str,
         index: list[rr.TimeColumn],
         points: np.ndarray,
-        present: np.ndarray,
+        present: np.ndarray | None,
         class_id: int,
         radii: np.ndarray | None = None,
     ) -> None:
-        self._send(path, index, skeleton_columns(points, present, class_id, radii))
+        """Queue the Points3D column set of ``points`` (n, J, 3) where ``present`` (n, J), or
+        without it where finite (`compact`)."""
+        self._send(path, index, points_columns(compact(points, present, radii), class_id))
 
     def _send_diagnostics(
         self,
@@ -489,17 +484,11 @@ class Recorder:
     ) -> None:
         assert self.truth is not None
         truth = self.truth(t_ns)
-        present = finite_xyz(truth)
-        self._send_skeleton("world/truth/skeleton", index, truth, present, 199)
-        evaluation = list(self.skeleton.evaluation)
+        self._send_skeleton("world/truth/skeleton", index, truth, None, 199)
         for method in self.options.methods:
-            estimate = chunk[f"{method}.position"]
-            error_cm = 100 * vector_norm(estimate - truth)
-            with warnings.catch_warnings():  # frames with no evaluable joint: NaN, quietly
-                warnings.simplefilter("ignore", RuntimeWarning)
-                mean = np.nanmean(error_cm[:, evaluation], axis=1)
+            error_cm, mean = errors(chunk[f"{method}.position"], truth, self.evaluation)
             self._scalars(f"error/{method}/joints", index, error_cm)
-            self._scalars(f"error/{method}/mean", index, mean[:, None])
+            self._scalars(f"error/{method}/mean", index, mean)  # NaN: no evaluable joint
 
     def _log_mocap(self) -> None:
         """Each mocap source at its own rate, on ``time`` only, in the global frame (the

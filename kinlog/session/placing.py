@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+Result = TypeVar("Result")
 
 
 def place(
@@ -91,17 +93,17 @@ def _place_rows(
             tracking_out[r, j] = tracking[i, source]
 
 
-def lazily_compiled(function: Callable[..., None]) -> Callable[..., None]:
+def lazily_compiled(function: Callable[..., Result]) -> Callable[..., Result]:
     """``function`` compiled by numba (nopython, nogil, cached on disk) at its first call, not
     before: numba is imported then, once per process, so importing the module that defines a
     kernel costs nothing (the recorder's `kinlog.record.derive` uses it too)."""
-    compiled: list[Callable[..., None]] = []
+    compiled: list[Callable[..., Result]] = []
 
-    def call(*args: Any) -> None:
+    def call(*args: Any) -> Result:
         if not compiled:
             numba = importlib.import_module("numba")
             compiled.append(numba.njit(cache=True, nogil=True)(function))
-        compiled[0](*args)
+        return compiled[0](*args)
 
     return call
 
