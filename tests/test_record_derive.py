@@ -55,7 +55,6 @@ def oracle(chunk: dict[str, np.ndarray], mirror: np.ndarray) -> dict[str, np.nda
     per_sensor = {"weight": weights, "noise": sd_cm, "d2": chunk["d2"], "vote": vote,
                   "theta": 100 * chunk["theta"], "tracking_state": chunk["tracking"]}  # fmt: skip
     return {
-        "positions": positions,
         "observed": np.swapaxes(chunk["valid"], 0, 1) & np.isfinite(positions).all(axis=-1),
         "radii": np.swapaxes(weight_radius(by_point), 0, 1),
         "quantities": np.stack([sensor_major(per_sensor[q]) for q in QUANTITIES]),
@@ -107,6 +106,8 @@ def test_derive_is_the_numpy_definitions_bit_for_bit(seed: int) -> None:
         assert got[name].dtype == want.dtype, name
         assert np.array_equal(got[name], want, equal_nan=want.dtype.kind == "f"), name
     assert np.isinf(got["shares"][0, 4, 1])  # k capped of 0 seen, as numpy divides
+    # the recorder's frames with a capped flag: a capped share above 0
+    assert np.array_equal(got["shares"][0] > 0, np.swapaxes(got["capped"].any(axis=2), 0, 1))
 
 
 def test_derive_by_hand_and_without_diagnostics() -> None:

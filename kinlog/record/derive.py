@@ -44,8 +44,6 @@ QUANTITIES = ("weight", "noise", "d2", "vote", "theta", "tracking_state")
 class Derived(NamedTuple):
     """One chunk's per-sensor display arrays, sensor-major."""
 
-    positions: np.ndarray
-    """(S, n, J, 3) float64 each sensor's observed positions."""
     observed: np.ndarray
     """(S, n, J) bool: valid and finite."""
     radii: np.ndarray
@@ -90,8 +88,8 @@ def derive(
 ) -> Derived:
     """`Derived` of one chunk: ``positions`` (n, S, J, 3), ``valid`` and ``noise`` (n, S, J),
     ``swapped`` (n, S), the skeleton's left/right ``mirror`` permutation (J,) and ``cap_cm``,
-    the noise sd's display cap. Without ``diagnostics`` only the positions, ``observed`` and
-    the radii are derived (the other fields are empty)."""
+    the noise sd's display cap. Without ``diagnostics`` only ``observed`` and the radii are
+    derived (the other fields are empty)."""
     n, n_sensors, n_joints = noise.shape
     # the compiled loop checks no index: the shapes it relies on are checked here
     expected = {"positions": (n, n_sensors, n_joints, 3), "valid": noise.shape,
@@ -108,7 +106,6 @@ def derive(
         raise ValueError("derive: mirror names a joint outside the skeleton")
     shape = (n_sensors, n, n_joints) if diagnostics is not None else (0, 0, 0)
     out = Derived(
-        np.empty((n_sensors, n, n_joints, 3)),
         np.empty((n_sensors, n, n_joints), dtype=np.bool_),
         np.empty((n_sensors, n, n_joints), dtype=np.float32),
         np.empty((len(QUANTITIES), *shape)),
@@ -147,7 +144,6 @@ def _derive(
     radius_min: float,
     radius_span: float,
     diagnostics: bool,
-    out_positions: np.ndarray,
     out_observed: np.ndarray,
     out_radii: np.ndarray,
     out_quantities: np.ndarray,
@@ -177,9 +173,6 @@ def _derive(
             capped_count, discontinuous_count, seen = 0, 0, 0
             for j in range(n_joints):
                 x, y, z = positions[i, s, j, 0], positions[i, s, j, 1], positions[i, s, j, 2]
-                out_positions[s, i, j, 0] = x
-                out_positions[s, i, j, 1] = y
-                out_positions[s, i, j, 2] = z
                 out_observed[s, i, j] = (
                     valid[i, s, j] and np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
                 )
@@ -230,7 +223,8 @@ def compact(
 
     numpy took five passes and a temporary for each (flat indexes, counts, a take, a cast and
     one more take for the radii, plus the finiteness mask), about a sixth of the recorder's
-    own work on the ~200 skeletons of a 10-minute recording."""
+    own work on the ~200 skeletons of a 10-minute recording. ``points`` may be strided (a
+    sensor's slice of a chunk's (n, S, J, 3)): it is read in place, not copied first."""
     n, n_joints = points.shape[:2]
     if points.shape[2:] != (3,):
         raise ValueError(f"compact: points are {points.shape}, expected (frames, joints, 3)")
@@ -238,7 +232,7 @@ def compact(
         if array is not None and np.shape(array) != (n, n_joints):
             raise ValueError(f"compact: {name} is {np.shape(array)}, expected {(n, n_joints)}")
     values, offsets, ids, sizes = _compact_kernel(
-        np.ascontiguousarray(points, dtype=np.float64),
+        np.asarray(points, dtype=np.float64),  # a sensor's strided slice too: read in place
         _NO_MASK if present is None else np.ascontiguousarray(present, dtype=np.bool_),
         present is not None,
         _NO_RADII if radii is None else np.ascontiguousarray(radii, dtype=np.float32),

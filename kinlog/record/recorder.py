@@ -405,16 +405,17 @@ class Recorder:
                         chunk["primary.d2"], chunk["primary.theta"])
             if self.options.diagnostics else None
         )  # fmt: skip
-        # every sensor's points, trust and diagnostics sensor-major (a sensor's (n, J) slice
-        # of an (n, S, J) array is strided, and each send would copy it again), one pass
-        derived = derive(chunk["positions"], chunk["valid"], chunk["primary.noise"],
+        # every sensor's trust and diagnostics sensor-major (a sensor's (n, J) slice of an
+        # (n, S, J) array is strided, and each send would copy it again), one pass
+        positions = chunk["positions"]
+        derived = derive(positions, chunk["valid"], chunk["primary.noise"],
                          chunk["primary.swapped"], self.mirror, NOISE_SD_CAP_CM,
                          diagnostics)  # fmt: skip
         for s, sensor in enumerate(self.sensors):
             self._send_skeleton(
                 f"world/{sensor}/skeleton",
                 index,
-                derived.positions[s],
+                positions[:, s],  # compact reads the strided slice in place
                 derived.observed[s],
                 s + 1,
                 derived.radii[s],
@@ -458,10 +459,10 @@ class Recorder:
             for quantity in PER_SENSOR:
                 self._scalars(f"fusion/{quantity}/{sensor}", index, by_sensor[quantity][s])
             self._scalars(f"fusion/swapped/{sensor}", index, derived.swapped[s][:, None])
-            capped = derived.capped[s]  # (n, J)
-            rows = np.flatnonzero(capped.any(axis=1))  # only frames with a flag
+            # only frames with a flag: a capped share above 0 (infinite: capped, none seen)
+            rows = np.flatnonzero(derived.shares[0, :, s] > 0)
             if len(rows):
-                values = np.where(capped[rows], 1.0, np.nan)
+                values = np.where(derived.capped[s][rows], 1.0, np.nan)
                 self._scalars(
                     f"fusion/capped/{sensor}", self._indexes(frames[rows], t_ns[rows]), values
                 )
