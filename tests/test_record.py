@@ -235,6 +235,33 @@ def test_two_records_of_one_session_are_two_recordings(session_dir: Path, tmp_pa
     assert name.startswith("session · default · ") and name == first.recording_name
 
 
+def test_the_sinks_take_each_chunk_of_frames_before_the_next_is_sent(
+    session_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At most one chunk of frames waits for the file writer: the recorder waits for the
+    sinks (a flush) before each send, so the SDK's queue cannot pile up a long session."""
+    import rerun as rr
+
+    import kinlog.record.recorder as recorder
+
+    calls: list[str] = []
+    for name in ("flush", "send_chunks"):
+        original = getattr(rr.RecordingStream, name)
+
+        def spy(self: rr.RecordingStream, *args: object, _f=original, _n=name, **kw: object):
+            calls.append(_n)
+            return _f(self, *args, **kw)
+
+        monkeypatch.setattr(rr.RecordingStream, name, spy)
+    monkeypatch.setattr(recorder, "CHUNK_FRAMES", 16)  # 90 frames: six chunks of frames
+    record_session(open_session(session_dir), tmp_path / "q.rrd", RecordOptions())
+    sends = [i for i, call in enumerate(calls) if call == "send_chunks"]
+    assert len(sends) >= 6
+    assert all(calls[i - 1] == "flush" for i in sends)
+    assert calls[-1] == "flush"  # and everything was delivered before the file was closed
+    assert len(read_rrd(tmp_path / "q.rrd")[0]["/world/fused/skeleton"]["frame"]) == N_FRAMES
+
+
 def test_record_cli_options(session_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "d.rrd"
     args = ["record", str(session_dir), "-o", str(out), "--decimate", "3", "--no-diagnostics",

@@ -191,6 +191,9 @@ class ChunkBatch:
     ) -> None:
         self._chunks.append(rrc.Chunk.from_columns(path, indexes, columns))
 
+    def __len__(self) -> int:
+        return len(self._chunks)
+
     def send(self, rec: rr.RecordingStream) -> None:
         """Send what was added, in its order, and start afresh."""
         if self._chunks:

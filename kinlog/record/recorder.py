@@ -388,7 +388,16 @@ class Recorder:
         self.entities.add(path)
 
     def _send_queued(self) -> None:
-        self.queued.send(self.rec)
+        """Send the queued chunks once the sinks have taken everything sent before them
+        (`delivered`): at most one chunk of frames is waiting to be written while the next is
+        built. Without the wait the sinks' queue is unbounded: when the file writer falls
+        behind (two busy cores, or the kernel throttling a long file's writeback) a 60-minute
+        recording piled up 100-300 MB in it, on some runs and not others; with it the peak
+        stays that of the first minutes, and the record is no slower (the writer catches up
+        while the next chunk is built)."""
+        if self.queued:
+            delivered(self.rec)
+            self.queued.send(self.rec)
 
     def _scalars(self, path: str, index: list[rr.TimeColumn], values: np.ndarray) -> None:
         self._send(path, index, scalar_columns(values))
@@ -580,6 +589,17 @@ def size_report(path: Path) -> dict[str, int]:
     return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
 
 
+def delivered(rec: rr.RecordingStream) -> None:
+    """Wait until the sinks of ``rec`` have taken everything sent (the file written, a viewer
+    sent to); a `KinlogError` after `FLUSH_TIMEOUT_S` (a viewer that stopped reading)."""
+    try:
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as err:
+        raise KinlogError(
+            f"the recording was not delivered within {FLUSH_TIMEOUT_S:g} s: {err}"
+        ) from None
+
+
 def recording_name(session: str, method: str, when: datetime | None = None) -> str:
     """The name the viewer lists a recording under: session, primary method, UTC time."""
     when = when or datetime.now(UTC)
@@ -666,12 +686,7 @@ def record_session(
                 for body in others:
                     if body != plan.bodies.get("main"):
                         recorder.run_other_body(int(body))
-            try:
-                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            except Exception as err:  # a viewer that stopped reading
-                raise KinlogError(
-                    f"the recording was not delivered within {FLUSH_TIMEOUT_S:g} s: {err}"
-                ) from None
+            delivered(rec)
             seconds = time.perf_counter() - start
             if live.serve:
                 serve_until_interrupted(live.serve_port)

@@ -36,7 +36,7 @@ from converters.skeletons import SkeletonModel
 from kinlog.errors import KinlogError
 
 if TYPE_CHECKING:
-    from kinlog.session.directory import Session
+    from kinlog.session.directory import SensorView, Session
     from kinlog.session.sync import SyncPlan
 
 WORLD_CONVENTIONS = ("motive_y_up", "bvh_y_up", "ros_z_up", "lab_z_up")
@@ -132,8 +132,7 @@ def estimate_floor(session: Session, plan: SyncPlan | None = None) -> Floor | No
     for s, view in enumerate(session.sensors()):
         if state[view.spec.name] == "uncalibrated":
             continue
-        positions, tracking = view.gather(plan.rows[s, pick])
-        session.release_pages()  # the sample touched pages all over the file
+        positions, tracking = _sampled(session, view, plan.rows[s, pick])
         ok = tracking == TRACKED
         hips = positions[:, list(base)].mean(axis=1)
         shoulders = positions[:, list(neck)].mean(axis=1)
@@ -165,6 +164,22 @@ def estimate_floor(session: Session, plan: SyncPlan | None = None) -> Floor | No
     return Floor(up, origin, source)
 
 
+def _sampled(session: Session, view: SensorView, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`SensorView.gather` of ``rows`` (-1: none), `SAMPLE_PIECE` rows at a time with the
+    source's pages handed back after each piece: an even sample of a long session touches
+    nearly every page of the columns it reads, and gathered at once it held them all (74 MB
+    of page cache at 60 minutes, on top of whatever the process held already)."""
+    positions = np.empty((len(rows), len(view.joints), 3))
+    tracking = np.empty((len(rows), len(view.joints)), dtype=np.uint8)
+    for start in range(0, len(rows), SAMPLE_PIECE):
+        piece = slice(start, start + SAMPLE_PIECE)
+        view.gather(rows[piece], positions=positions[piece], tracking=tracking[piece])
+        session.release_pages()
+    return positions, tracking
+
+
+SAMPLE_PIECE = 500
+"""Sampled rows gathered between two hand-backs of the pages (`_sampled`)."""
 MIN_FRAMES = 10
 """Frames with head and both feet needed for `floor_from_points`."""
 FOOT_PAIRS = {
