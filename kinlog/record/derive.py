@@ -252,39 +252,33 @@ def _compact(
     radii: np.ndarray,
     use_radii: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`compact`'s pass, compiled by numba: count each frame's kept points (the offsets),
-    then write them, their joints and radii, in row-major order."""
+    """`compact`'s pass, compiled by numba: each kept point, its joint and radius written in
+    row-major order into room for every point, the prefix they fill returned (one pass; a
+    count first and a second pass was a third slower)."""
     n, n_joints = points.shape[0], points.shape[1]
-    keep = np.empty((n, n_joints), dtype=np.bool_)
     offsets = np.empty(n + 1, dtype=np.int32)
     offsets[0] = 0
+    values = np.empty((n * n_joints, 3), dtype=np.float32)
+    ids = np.empty(n * n_joints, dtype=np.uint16)
+    sizes = np.empty(n * n_joints if use_radii else 0, dtype=np.float32)
     m = 0
     for i in range(n):
         for j in range(n_joints):
+            x, y, z = points[i, j, 0], points[i, j, 1], points[i, j, 2]
             if use_present:
                 kept = present[i, j]
             else:  # finite_xyz
-                kept = (np.isfinite(points[i, j, 0]) and np.isfinite(points[i, j, 1])
-                        and np.isfinite(points[i, j, 2]))  # fmt: skip
-            keep[i, j] = kept
+                kept = np.isfinite(x) and np.isfinite(y) and np.isfinite(z)
             if kept:
+                values[m, 0] = np.float32(x)
+                values[m, 1] = np.float32(y)
+                values[m, 2] = np.float32(z)
+                ids[m] = j
+                if use_radii:
+                    sizes[m] = radii[i, j]
                 m += 1
         offsets[i + 1] = m
-    values = np.empty((m, 3), dtype=np.float32)
-    ids = np.empty(m, dtype=np.uint16)
-    sizes = np.empty(m if use_radii else 0, dtype=np.float32)
-    k = 0
-    for i in range(n):
-        for j in range(n_joints):
-            if keep[i, j]:
-                values[k, 0] = np.float32(points[i, j, 0])
-                values[k, 1] = np.float32(points[i, j, 1])
-                values[k, 2] = np.float32(points[i, j, 2])
-                ids[k] = j
-                if use_radii:
-                    sizes[k] = radii[i, j]
-                k += 1
-    return values, offsets, ids, sizes
+    return values[:m], offsets, ids[:m], sizes[:m]
 
 
 _compact_kernel = lazily_compiled(_compact)
