@@ -284,24 +284,30 @@ def test_record_cli_options(session_dir: Path, tmp_path: Path) -> None:
     assert "/focus/ElbowLeft/weight" in read_rrd(out)[0]
 
 
-def test_record_logs_error_and_truth_against_the_session_mocap(tmp_path: Path) -> None:
-    """A session with a mocap source gets error/<method> for default, centre and average
-    (the default comparison): the sensors see the truth plus a known constant 2 cm offset
-    along x, so every joint's error is 2 cm; the truth is on both timelines."""
+def mocap_session(folder: Path) -> Path:
+    """Two Kinects that see the mocap's motion shifted 2 cm along x, and the mocap."""
     truth = wave_motion(N_FRAMES, seed=4, noise_seed=0)
     shifted = truth.positions + np.array([0.02, 0.0, 0.0])
     for i in range(2):
         write_kinect_csv(
-            tmp_path / f"k{i}.csv",
+            folder / f"k{i}.csv",
             type(truth)(shifted, np.full_like(truth.tracking_state, 2), truth.present),
         )
-    write_kinect_csv(tmp_path / "mocap.csv", truth)
+    write_kinect_csv(folder / "mocap.csv", truth)
     create_session(
-        tmp_path / "s",
-        [(f"k{i}", tmp_path / f"k{i}.csv") for i in range(2)],
-        mocap=[("mocap", tmp_path / "mocap.csv")],
-        calibration=identity_extrinsics(tmp_path, 2),
+        folder / "s",
+        [(f"k{i}", folder / f"k{i}.csv") for i in range(2)],
+        mocap=[("mocap", folder / "mocap.csv")],
+        calibration=identity_extrinsics(folder, 2),
     )
+    return folder / "s"
+
+
+def test_record_logs_error_and_truth_against_the_session_mocap(tmp_path: Path) -> None:
+    """A session with a mocap source gets error/<method> for default, centre and average
+    (the default comparison): the sensors see the truth plus a known constant 2 cm offset
+    along x, so every joint's error is 2 cm; the truth is on both timelines."""
+    mocap_session(tmp_path)
     out = tmp_path / "m.rrd"
     result = runner.invoke(app, ["record", str(tmp_path / "s"), "-o", str(out)])
     assert result.exit_code == 0, result.output
@@ -324,6 +330,39 @@ def test_record_logs_error_and_truth_against_the_session_mocap(tmp_path: Path) -
     want = mocap_truth(session)(t_ns)
     np.testing.assert_allclose(grid["Points3D:positions"][5], want[5], rtol=1e-6)
     assert len(grid["Points3D:positions"][-1]) == 0  # no truth there: no points
+
+
+def test_the_mocap_goes_out_with_the_chunks_of_frames_every_row_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each chunk of frames sends its share of the mocap rows (whole pieces), the rest after
+    the stream: every mocap row is logged once, in the file's order, and the first pieces
+    went out before the last frames (a live viewer sees the mocap as the frames arrive)."""
+    import kinlog.record.recorder as recorder
+
+    session_dir = mocap_session(tmp_path)
+    sent: list[str] = []
+    add = recorder.ChunkBatch.add
+
+    def spy(self: recorder.ChunkBatch, path: str, *args: object) -> None:
+        sent.append(path)
+        add(self, path, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(recorder.ChunkBatch, "add", spy)
+    monkeypatch.setattr(recorder, "CHUNK_FRAMES", 16)
+    monkeypatch.setattr(recorder, "MOCAP_CHUNK_ROWS", 10)
+    out = tmp_path / "i.rrd"
+    session = open_session(session_dir)
+    record_session(session, out, RecordOptions(), truth=mocap_truth(session))
+    mocap = [i for i, path in enumerate(sent) if path == "world/mocap/skeleton"]
+    fused = [i for i, path in enumerate(sent) if path == "world/fused/skeleton"]
+    assert len(mocap) == 9 and len(fused) == 6  # 90 rows in pieces of 10; 90 frames by 16
+    assert mocap[0] < fused[-1]
+    table = session.source("mocap")[1]
+    logged = read_rrd(out)[0]["/world/mocap/skeleton"]
+    times = np.asarray(logged["time"], dtype="timedelta64[ns]").astype(np.int64)
+    t_ns = table.column("timestamp_ns").to_numpy() - session.plan().grid.anchor_ns
+    assert np.array_equal(times, t_ns)  # each row once, in order
 
 
 def test_record_reports_coverage_of_the_take(tmp_path: Path) -> None:

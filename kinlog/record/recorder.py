@@ -147,6 +147,7 @@ class Recorder:
         self.mirror = mirror_permutation(self.skeleton)
         self.evaluation = np.asarray(self.skeleton.evaluation, dtype=np.int64)
         self.queued = ChunkBatch()
+        self.mocap_rows: dict[str, int] = {}  # each mocap source's rows queued so far
 
     # -- static setup, logged once -------------------------------------------------------
     def log_static(self) -> None:
@@ -302,7 +303,8 @@ class Recorder:
         block is fused in the background while this one is logged: `Session.run`)."""
         blocks = self.session.run(self.options.methods, self.options.config, self.plan)
         logged = self._stream(blocks, self._logged, self._flush)
-        self._log_mocap()
+        self._queue_mocap(1.0)  # what the chunks of frames left of the mocap
+        self._send_queued()
         return logged
 
     def _stream(
@@ -439,6 +441,7 @@ class Recorder:
             self._send_diagnostics(frames, t_ns, index, chunk, derived)
         if self.truth is not None:
             self._send_errors(index, t_ns, chunk)
+        self._queue_mocap((int(frames[-1]) + 1) / self.plan.grid.frames)
         self._send_queued()
         return len(frames)
 
@@ -500,14 +503,21 @@ class Recorder:
             self._scalars(f"error/{method}/joints", index, error_cm)
             self._scalars(f"error/{method}/mean", index, mean)  # NaN: no evaluable joint
 
-    def _log_mocap(self) -> None:
+    def _queue_mocap(self, done: float) -> None:
         """Each mocap source at its own rate, on ``time`` only, in the global frame (the
-        truth on the grid, on both timelines, is ``world/truth/skeleton``)."""
+        truth on the grid, on both timelines, is ``world/truth/skeleton``): queued up to the
+        share ``done`` of its rows in whole pieces of ``MOCAP_CHUNK_ROWS`` (1: every row
+        left). Each chunk of frames queues its share, so a live viewer sees the mocap as the
+        frames arrive, and the mocap is read and sent while the next block is fused instead
+        of after the stream."""
         for m, spec in enumerate(self.session.manifest.mocap):
             meta, table = self.session.source(spec.name)
+            stop = table.num_rows
+            if done < 1:
+                stop = int(stop * done) // MOCAP_CHUNK_ROWS * MOCAP_CHUNK_ROWS
             joints = np.arange(meta.skeleton.n_joints)
-            for start in range(0, table.num_rows, MOCAP_CHUNK_ROWS):
-                rows = table.slice(start, MOCAP_CHUNK_ROWS)
+            for start in range(self.mocap_rows.get(spec.name, 0), stop, MOCAP_CHUNK_ROWS):
+                rows = table.slice(start, min(MOCAP_CHUNK_ROWS, stop - start))
                 t_ns = rows.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
                 points = np.empty((rows.num_rows, len(joints), 3))
                 tracking = np.empty(points.shape[:2], dtype=np.uint8)
@@ -517,8 +527,8 @@ class Recorder:
                 self._send_skeleton(
                     "world/mocap/skeleton", self._indexes(None, t_ns), points, present, 200 + m
                 )
-                self._send_queued()
                 self.session.release_pages()
+                self.mocap_rows[spec.name] = start + rows.num_rows
 
 
 def _points(
