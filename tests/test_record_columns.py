@@ -13,7 +13,13 @@ import pytest
 import rerun as rr
 
 from kinlog.record.derive import compact, errors
-from kinlog.record.layout import PresentPoints, present_points, scalar_columns, skeleton_columns
+from kinlog.record.layout import (
+    PresentPoints,
+    present_points,
+    scalar_columns,
+    skeleton_columns,
+    time_indexes,
+)
 from kinlog.record.recorder import vector_norm
 
 
@@ -167,3 +173,16 @@ def test_errors_against_numpy_and_by_hand() -> None:
         errors(estimate, truth, np.array([3]))
     with pytest.raises(ValueError, match="differ"):
         errors(estimate, truth[:, :2], np.array([0]))
+
+
+def test_time_indexes_keep_every_nanosecond() -> None:
+    """A 30 Hz clock's durations reach Rerun exact (in float seconds, 7 % came back 1 ns
+    short); Unix clocks become timestamps, exact too; frames are the sequence given."""
+    t_ns = np.arange(1024, dtype=np.int64) * 33_333_333 + 10**12
+    frames, time = time_indexes(np.arange(1024), t_ns, 5)
+    assert frames.times.to_numpy().tolist() == list(range(1024))
+    assert np.array_equal(time.times.to_numpy().astype(np.int64), t_ns - 5)
+    unix = t_ns + 1_700_000_000 * 10**9
+    (stamps,) = time_indexes(None, unix, int(unix[0]))
+    assert stamps.times.type == pa.timestamp("ns")
+    assert np.array_equal(stamps.times.to_numpy().astype(np.int64), unix)

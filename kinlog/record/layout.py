@@ -43,11 +43,13 @@ def skeleton_class(
 
 def time_indexes(frames: np.ndarray | None, t_ns: np.ndarray, start_ns: int) -> list[rr.TimeColumn]:
     """``frame`` (when given) and ``time``: a timestamp for Unix clocks, else a duration from
-    ``start_ns``."""
+    ``start_ns``, both to the nanosecond (a duration handed to Rerun in float seconds came
+    back 1 ns short for 7 % of the frames of a 30 Hz clock: Rerun multiplies by 1e9 and
+    truncates)."""
     if start_ns > UNIX_EPOCH_THRESHOLD_NS:
         time_col = rr.TimeColumn("time", timestamp=t_ns.astype("datetime64[ns]"))
     else:
-        time_col = rr.TimeColumn("time", duration=(t_ns - start_ns) / 1e9)
+        time_col = rr.TimeColumn("time", duration=(t_ns - start_ns).astype("timedelta64[ns]"))
     return [time_col] if frames is None else [rr.TimeColumn("frame", sequence=frames), time_col]
 
 
