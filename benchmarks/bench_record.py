@@ -1,19 +1,21 @@
 """kinlog record end to end: a simulated 5-Kinect session with mocap, three methods, to .rrd.
 
-Simulates a 10-minute session (18,001 grid frames) and a 1-minute one, each in a child
-process, then records each in a fresh child (default, average and centre, diagnostics and
-errors against the mocap) and reports frames/s, peak memory (the child's VmHWM, and its
-peak anonymous memory, which leaves out the page cache of the memory-mapped session files)
-and file size. Baselines, run in the same child: fusing the same three methods without Rerun
-(``Session.run``: ``ratio_to_fuse_only`` says what logging adds), and reading the sources onto
-the grid alone (``Session.blocks`` and the mocap truth) plus sending the recording's own
-chunks to Rerun alone (``ratio_to_read_plus_send``, target 1.5x). Each leg runs ``--repeat``
-times in its child and its fastest run counts (a loaded machine slows some runs, never speeds
-one up); the peak memory is the child's after the fusing and recording legs, before the
-reading and sending ones. Each record writes to a path with no file at it (the last run's
-is removed first, untimed), as the send leg writes to a new file. Targets: 10 minutes under
-30 s and 1 GB, peak memory within 25 % of the 1-minute one. ``--json`` also gives the
-uncompressed size per entity family (``sizes``), what each entity costs.
+Simulates a 10-minute session (18,001 grid frames) and a 1-minute one, each in a child process,
+then records each in a fresh child (default, average and centre, diagnostics and errors against
+the mocap) and reports frames/s, peak memory (the child's VmHWM, and its peak anonymous memory,
+which leaves out the page cache of the memory-mapped session files) and file size. Baselines,
+run in the same child: fusing the same three methods without Rerun (``Session.run``:
+``ratio_to_fuse_only`` says what logging adds), and reading what the record reads of the
+sources alone (``Session.blocks``, the mocap truth on the grid, and the mocap rows at their own
+rate, `mocap_rows`, of which ``mocap_rows_s``) plus sending the recording's own chunks to Rerun
+alone (``ratio_to_read_plus_send``, target 1.5x; ``ratio_without_mocap_rows`` leaves the mocap
+rows out of the reading, as earlier versions of this leg did). Each leg runs ``--repeat`` times
+in its child and its fastest run counts (a loaded machine slows some runs, never speeds one
+up); the peak memory is the child's after the fusing and recording legs, before the reading and
+sending ones. Each record writes to a path with no file at it (the last run's is removed first,
+untimed), as the send leg writes to a new file. Targets: 10 minutes under 30 s and 1 GB, peak
+memory within 25 % of the 1-minute one. ``--json`` also gives the uncompressed size per entity
+family (``sizes``), what each entity costs.
 
 The figures measured with it, and what they say, are in the README ("Benchmarks").
 
@@ -77,16 +79,24 @@ fuse_s, _ = best(fuse_only)
 # file's data back on a rename over an old one)
 record_s, summary = best(record, before=lambda: os.path.exists({rrd!r}) and os.remove({rrd!r}))
 peak_rss, peak_anon = status("VmHWM"), anon[0]  # record's own peak, before the baselines
-# the two legs record pays beside fusion, each alone: reading the sources onto the grid (and
-# the mocap truth), and sending the same data to Rerun (the recording's own chunks, loaded
-# first, sent to a new file)
+# the two legs record pays beside fusion, each alone: reading what it reads of the sources
+# (the Kinects onto the grid, the mocap truth on the grid, the mocap rows at their own rate),
+# and sending the same data to Rerun (the recording's own chunks, loaded first, sent to a new
+# file)
+from kinlog.record.recorder import MOCAP_CHUNK_ROWS, mocap_rows
 def read_only():
     session = open_session({path!r})
     plan = session.plan()
     for _ in session.blocks(plan):
         pass
     mocap_truth(session)(plan.grid.times())
-read_s, _ = best(read_only)
+    start = time.perf_counter()
+    for spec in session.manifest.mocap:
+        rows = session.source(spec.name)[1].num_rows
+        for first in range(0, rows, MOCAP_CHUNK_ROWS):
+            mocap_rows(session, spec, first, min(first + MOCAP_CHUNK_ROWS, rows))
+    return time.perf_counter() - start
+read_s, mocap_s = best(read_only)
 import rerun as rr
 import rerun.chunk as rrc
 chunks = list(rrc.RrdReader({rrd!r}).stream())
@@ -102,7 +112,7 @@ for _ in range({repeat}):
 send_s = min(sends)
 del chunks
 print(json.dumps({{"frames": summary.frames, "record_s": record_s, "fuse_only_s": fuse_s,
-                  "read_only_s": read_s, "send_only_s": send_s,
+                  "read_only_s": read_s, "mocap_rows_s": mocap_s, "send_only_s": send_s,
                   "bytes": summary.bytes, "sizes": summary.sizes,
                   "peak_rss_mb": peak_rss / 1024, "peak_anon_mb": peak_anon / 1024}}))
 """
@@ -121,6 +131,9 @@ def measure(folder: Path, minutes: float, repeat: int) -> dict[str, float]:
     out["frames_per_s"] = out["frames"] / out["record_s"]
     out["ratio_to_fuse_only"] = out["record_s"] / out["fuse_only_s"]
     out["ratio_to_read_plus_send"] = out["record_s"] / (out["read_only_s"] + out["send_only_s"])
+    out["ratio_without_mocap_rows"] = out["record_s"] / (
+        out["read_only_s"] - out["mocap_rows_s"] + out["send_only_s"]
+    )
     return out
 
 
@@ -152,8 +165,9 @@ def main() -> None:
         print(
             f"{name:>7}: {r['frames']} frames in {r['record_s']:.1f} s "
             f"({r['frames_per_s']:.0f} frames/s, {r['ratio_to_fuse_only']:.2f}x fusing "
-            f"alone, {r['ratio_to_read_plus_send']:.2f}x reading ({r['read_only_s']:.1f} s) plus "
-            f"sending ({r['send_only_s']:.1f} s) alone), {r['bytes'] / 1e6:.0f} MB file, peak "
+            f"alone, {r['ratio_to_read_plus_send']:.2f}x reading ({r['read_only_s']:.2f} s, "
+            f"{r['mocap_rows_s']:.2f} s of it the mocap rows) plus "
+            f"sending ({r['send_only_s']:.2f} s) alone), {r['bytes'] / 1e6:.0f} MB file, peak "
             f"{r['peak_rss_mb']:.0f} MB "
             f"({r['peak_anon_mb']:.0f} MB anonymous)"
         )

@@ -511,24 +511,33 @@ class Recorder:
         frames arrive, and the mocap is read and sent while the next block is fused instead
         of after the stream."""
         for m, spec in enumerate(self.session.manifest.mocap):
-            meta, table = self.session.source(spec.name)
-            stop = table.num_rows
+            stop = self.session.source(spec.name)[1].num_rows
             if done < 1:
                 stop = int(stop * done) // MOCAP_CHUNK_ROWS * MOCAP_CHUNK_ROWS
-            joints = np.arange(meta.skeleton.n_joints)
             for start in range(self.mocap_rows.get(spec.name, 0), stop, MOCAP_CHUNK_ROWS):
-                rows = table.slice(start, min(MOCAP_CHUNK_ROWS, stop - start))
-                t_ns = rows.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
-                points = np.empty((rows.num_rows, len(joints), 3))
-                tracking = np.empty(points.shape[:2], dtype=np.uint8)
-                place(positions_array(rows), tracking_array(rows), joints,
-                      np.arange(rows.num_rows), spec.to_global, points, tracking)  # fmt: skip
-                present = (tracking > 0) & finite_xyz(points)
+                end = min(start + MOCAP_CHUNK_ROWS, stop)
+                t_ns, points, present = mocap_rows(self.session, spec, start, end)
                 self._send_skeleton(
                     "world/mocap/skeleton", self._indexes(None, t_ns), points, present, 200 + m
                 )
-                self.session.release_pages()
-                self.mocap_rows[spec.name] = start + rows.num_rows
+                self.mocap_rows[spec.name] = end
+
+
+def mocap_rows(
+    session: Session, spec: SourceSpec, start: int, stop: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``start:stop`` of the mocap source ``spec`` as the recording shows them: times
+    on the session clock (ns), every point in the global frame (n, J, 3) and which are
+    present (tracked and finite), the pages read handed back after."""
+    meta, table = session.source(spec.name)
+    rows = table.slice(start, stop - start)
+    t_ns = rows.column("timestamp_ns").to_numpy() + spec.clock_offset_ns
+    points = np.empty((rows.num_rows, meta.skeleton.n_joints, 3))
+    tracking = np.empty(points.shape[:2], dtype=np.uint8)
+    place(positions_array(rows), tracking_array(rows), np.arange(meta.skeleton.n_joints),
+          np.arange(rows.num_rows), spec.to_global, points, tracking)  # fmt: skip
+    session.release_pages()
+    return t_ns, points, (tracking > 0) & finite_xyz(points)
 
 
 def _points(
