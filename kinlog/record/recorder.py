@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -298,10 +299,13 @@ class Recorder:
         )
 
     # -- streaming ----------------------------------------------------------------------
-    def run(self) -> int:
+    def run(self, blocks: Iterable[SessionBlock] | None = None) -> int:
         """Fuse with every method, logging a chunk at a time; returns frames logged (the next
-        block is fused in the background while this one is logged: `Session.run`)."""
-        blocks = self.session.run(self.options.methods, self.options.config, self.plan)
+        block is fused in the background while this one is logged: `Session.run`).
+        ``blocks``: that pipeline when the caller started it already (`record_session`
+        does, so that the next block is fused during the set-up)."""
+        if blocks is None:
+            blocks = self.session.run(self.options.methods, self.options.config, self.plan)
         logged = self._stream(blocks, self._logged, self._flush)
         self._queue_mocap(1.0)  # what the chunks of frames left of the mocap
         self._send_queued()
@@ -608,6 +612,13 @@ def size_report(path: Path) -> dict[str, int]:
     return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
 
 
+def primed(blocks: Iterator[SessionBlock]) -> Iterator[SessionBlock]:
+    """``blocks`` with the first one made now (and with it the next one started in
+    `Session.run`'s background thread), not at the first ``next``."""
+    first = next(blocks, None)
+    return blocks if first is None else itertools.chain([first], blocks)
+
+
 def delivered(rec: rr.RecordingStream) -> None:
     """Wait until the sinks of ``rec`` have taken everything sent (the file written, a viewer
     sent to); a `KinlogError` after `FLUSH_TIMEOUT_S` (a viewer that stopped reading)."""
@@ -683,6 +694,10 @@ def record_session(
     live.check()
     start = time.perf_counter()
     plan = session.plan(options.body)
+    # the pipeline first: its start-up checks and warnings come before any set-up, and the
+    # next block is fused in the background while the floor, the sinks, the blueprint and the
+    # static entities are set up on this thread
+    blocks = primed(session.run(options.methods, options.config, plan))
     # the floor estimate samples the main subject's plan: this one, unless --body chose another
     scene = scene_of(session, options, truth is not None, plan if options.body is None else None)
     recording_id = str(uuid.uuid4())
@@ -699,7 +714,7 @@ def record_session(
             rec.send_recording_name(name)
             recorder = Recorder(session, plan, options, truth, rec)
             recorder.log_static()
-            logged = recorder.run()
+            logged = recorder.run(blocks)
             if options.all_bodies:
                 others: dict[str, object] = plan.bodies.get("bodies", {})  # type: ignore[assignment]
                 for body in others:
