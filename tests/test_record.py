@@ -262,6 +262,32 @@ def test_the_sinks_take_each_chunk_of_frames_before_the_next_is_sent(
     assert len(read_rrd(tmp_path / "q.rrd")[0]["/world/fused/skeleton"]["frame"]) == N_FRAMES
 
 
+def test_a_set_up_that_fails_stops_the_fusing_thread(
+    session_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The pipeline starts before the set-up (its next block fused meanwhile); a set-up that
+    raises leaves no background thread behind and no file, even while the error is held."""
+    import threading
+
+    import kinlog.record.recorder as recorder
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("blueprint broke")
+
+    from kinlog.session.directory import Session
+
+    run = Session.run  # blocks of 16 frames: the thread has more to fuse than one block
+    monkeypatch.setattr(Session, "run", lambda self, m, c=None, p=None: run(self, m, c, p, 16))
+    monkeypatch.setattr(recorder, "blueprint", broken)
+    with pytest.raises(RuntimeError, match="blueprint broke") as failure:
+        record_session(open_session(session_dir), tmp_path / "x.rrd", RecordOptions())
+    # the traceback (a notebook keeps the last one) holds record_session's frame and with it
+    # the pipeline: the thread is stopped anyway
+    assert failure.tb is not None
+    assert not [t for t in threading.enumerate() if t.name == "kinlog-ahead"]
+    assert not list(tmp_path.iterdir())
+
+
 def test_record_cli_options(session_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "d.rrd"
     args = ["record", str(session_dir), "-o", str(out), "--decimate", "3", "--no-diagnostics",

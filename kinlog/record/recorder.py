@@ -694,16 +694,22 @@ def record_session(
     live.check()
     start = time.perf_counter()
     plan = session.plan(options.body)
-    # the pipeline first: its start-up checks and warnings come before any set-up, and the
-    # next block is fused in the background while the floor, the sinks, the blueprint and the
-    # static entities are set up on this thread
-    blocks = primed(session.run(options.methods, options.config, plan))
-    # the floor estimate samples the main subject's plan: this one, unless --body chose another
-    scene = scene_of(session, options, truth is not None, plan if options.body is None else None)
-    recording_id = str(uuid.uuid4())
-    name = recording_name(session.manifest.name, options.methods[0])
-    rec = rr.RecordingStream("kinlog", recording_id=recording_id, send_properties=True)
     with ExitStack() as stack:
+        # the pipeline first: its start-up checks and warnings come before any set-up, and
+        # the next block is fused in the background while the floor, the sinks, the
+        # blueprint and the static entities are set up on this thread; a set-up that fails
+        # stops that thread on the way out
+        pipeline = session.run(options.methods, options.config, plan)
+        stack.callback(getattr(pipeline, "close", lambda: None))
+        blocks = primed(pipeline)
+        # the floor estimate samples the main subject's plan: this one, unless --body chose
+        # another
+        scene = scene_of(
+            session, options, truth is not None, plan if options.body is None else None
+        )
+        recording_id = str(uuid.uuid4())
+        name = recording_name(session.manifest.name, options.methods[0])
+        rec = rr.RecordingStream("kinlog", recording_id=recording_id, send_properties=True)
         tmp = None if output is None else stack.enter_context(atomic_path(output))
         try:
             live.start(rec)
