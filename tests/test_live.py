@@ -19,8 +19,9 @@ from rrd_helpers import read_rrd
 
 from converters.ntu import NtuReader
 from converters.schema import positions_array
-from kinlog.record.live import port_is_free
-from kinlog.record.recorder import RecordOptions, record_session, size_report
+from kinlog.errors import KinlogError
+from kinlog.record.live import FLUSH_TIMEOUT_S, port_is_free
+from kinlog.record.recorder import RecordOptions, delivered, record_session, size_report
 from kinlog.session.directory import create_session, open_session
 from kinlog.simulate.samples import wave_motion, write_kinect_csv
 
@@ -285,3 +286,16 @@ def test_view_web_serves_the_web_viewer_on_loopback(session_dir: Path, tmp_path:
     while not (port_is_free(web) and port_is_free(grpc)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert port_is_free(web) and port_is_free(grpc)
+
+
+def test_a_viewer_that_stops_reading_is_one_error_not_a_hang() -> None:
+    """Every wait for the sinks (before each chunk of frames, and at the end) gives up after
+    FLUSH_TIMEOUT_S with a kinlog error that says so, not the SDK's exception."""
+
+    class Stuck:
+        def flush(self, timeout_sec: float) -> None:
+            assert timeout_sec == FLUSH_TIMEOUT_S
+            raise TimeoutError("flush timed out")
+
+    with pytest.raises(KinlogError, match=f"not delivered within {FLUSH_TIMEOUT_S:g} s"):
+        delivered(Stuck())  # type: ignore[arg-type]
