@@ -90,3 +90,28 @@ def test_a_session_floor_from_a_given_plan_is_the_one_it_plans_itself(
     given = session.floor(plan)
     assert alone is not None and given is not None
     assert np.array_equal(alone.up, given.up) and np.array_equal(alone.origin, given.origin)
+
+
+def test_the_sample_is_gathered_in_pieces_as_it_would_be_at_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The floor's sample is read a piece at a time with the pages handed back after each
+    (an even sample of a long session touches every page): the same positions and tracking,
+    bit for bit, as one gather, rows without a source row (-1) included, and the pages handed
+    back once per piece."""
+    import kinlog.session.floor as floor
+
+    simulate_session(tmp_path / "s", builtin_motion("walk_circle", 5, 0), seed=0)
+    session = open_session(tmp_path / "s")
+    view = session.sensors()[1]
+    rows = session.plan().rows[1, ::3].copy()
+    rows[[0, 7, 20]] = -1
+    released: list[int] = []
+    release = session.release_pages
+    monkeypatch.setattr(session, "release_pages", lambda: (released.append(1), release())[1])
+    monkeypatch.setattr(floor, "SAMPLE_PIECE", 13)
+    positions, tracking = floor._sampled(session, view, rows)
+    whole_positions, whole_tracking = view.gather(rows)
+    assert np.array_equal(positions, whole_positions, equal_nan=True)
+    assert np.array_equal(tracking, whole_tracking)
+    assert len(released) == -(-len(rows) // 13)
