@@ -64,8 +64,9 @@ def hide_labels(rec: rr.RecordingStream, path: str, radius: float | None = None)
 
 
 class ListColumn(rr.ComponentColumn):
-    """A component column of rows cut from one Arrow array by offsets, its list array built
-    once here. The recorder builds its columns' arrays from numpy directly, without copying
+    """A component column of ``len(offsets) - 1`` rows, row i holding
+    ``values[offsets[i]:offsets[i + 1]]`` (``offsets``: an Arrow int32 array), its list array
+    built once here. The recorder builds its columns' arrays from numpy directly, without copying
     them: Rerun's component batches (``rrc.ScalarBatch`` and the like) copy every value once
     more and check it, and ``rr.ComponentColumn`` converts its numpy offsets to Arrow at
     every send, which costs a quarter of sending a column (a recording sends a few thousand).
@@ -78,12 +79,6 @@ class ListColumn(rr.ComponentColumn):
 
     def as_arrow_array(self) -> pa.Array:
         return self._rows
-
-
-def arrow_column(descriptor: Any, values: pa.Array, offsets: pa.Array) -> ListColumn:
-    """A component column of ``len(offsets) - 1`` rows, row i holding
-    ``values[offsets[i]:offsets[i + 1]]`` (``offsets``: an Arrow int32 array)."""
-    return ListColumn(descriptor, values, offsets)
 
 
 @functools.lru_cache(maxsize=64)
@@ -154,16 +149,16 @@ def points_columns(kept: PresentPoints, class_id: int) -> list[rr.ComponentColum
     )
     n_points = len(kept.joint_ids)
     columns: list[rr.ComponentColumn] = [
-        arrow_column(_POINTS.descriptor_positions(), positions, offsets),
-        arrow_column(_POINTS.descriptor_keypoint_ids(), pa.array(kept.joint_ids, _U16), offsets),
-        arrow_column(
+        ListColumn(_POINTS.descriptor_positions(), positions, offsets),
+        ListColumn(_POINTS.descriptor_keypoint_ids(), pa.array(kept.joint_ids, _U16), offsets),
+        ListColumn(
             _POINTS.descriptor_class_ids(),
             pa.array(np.full(n_points, class_id, dtype=np.uint16), type=_U16),
             offsets,
         ),
     ]
     if kept.radii is not None:
-        columns.append(arrow_column(_POINTS.descriptor_radii(), _values(kept.radii, _F32), offsets))
+        columns.append(ListColumn(_POINTS.descriptor_radii(), _values(kept.radii, _F32), offsets))
     return columns
 
 
@@ -229,7 +224,7 @@ def scalar_columns(values: np.ndarray) -> list[rr.ComponentColumn]:
     if values.ndim != 2:
         raise ValueError(f"scalars need a (frames, series) array, got shape {values.shape}")
     n, k = values.shape
-    return [arrow_column(_SCALARS.descriptor_scalars(), _values(values, _F64), even_offsets(n, k))]
+    return [ListColumn(_SCALARS.descriptor_scalars(), _values(values, _F64), even_offsets(n, k))]
 
 
 _POINTS, _SCALARS = rr.Points3D, rr.Scalars
