@@ -1,4 +1,6 @@
-"""What a recording shows of each sensor's observations, derived from a chunk in one pass.
+"""What a recording shows, derived from a chunk of frames in compiled passes: each sensor's
+trust and diagnostics (`derive`), each skeleton's present points (`compact`) and each method's
+errors against the mocap (`errors`).
 
 Per chunk of n frames the recorder logs, for each of S sensors and J joints, sensor-major (a
 sensor's (n, J) slice contiguous, so sending it copies nothing):
@@ -23,8 +25,12 @@ work, most of it holding the GIL the next block's fusing needs; `derive` does it
 compiled pass that releases the GIL, and the tests check it bit for bit against those numpy
 expressions.
 
-numba is imported, and the pass compiled (once per machine, numba's cache), at the first
-`derive`, not with this module.
+`compact` gives the points a Points3D column shows, as `kinlog.record.layout.present_points`
+does in numpy (the importer's path, which does not import numba), and `errors` each joint's
+error in cm and their mean over the evaluation joints.
+
+numba is imported, and each pass compiled (once per machine, numba's cache), at its first
+call, not with this module.
 """
 
 from __future__ import annotations
